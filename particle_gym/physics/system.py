@@ -1,0 +1,139 @@
+"""Dynamic state of a batch of particle systems and the handout's solver interface.
+
+``ParticleSystem`` owns the state arrays, each with a leading batch axis (``num_envs`` systems
+sharing one :class:`~particle_gym.physics.model.Model`), preallocated once:
+
+* ``x``: (num_envs, n, d) positions, m
+* ``v``: (num_envs, n, d) velocities, m/s
+* ``t``: (num_envs,) time, s
+* ``control``: (num_envs, n, d) control forces, N, held constant over a ``step`` call
+
+The solver interface of the handout: :attr:`dim` (phase-space dimension of one system),
+:meth:`get_state` / :meth:`set_state` (the phase-space vector ``y = [x, v]`` per system) and
+:meth:`deriv_eval` (``dy/dt = [v, f/m]``). Any ODE solver can drive a system through these three
+(the tests drive it with ``scipy.integrate.solve_ivp``); :meth:`step` runs the package's own
+compiled integrators with collisions after every substep.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from particle_gym.physics import kernels
+from particle_gym.physics.integrators import INTEGRATORS
+from particle_gym.physics.model import Model
+from particle_gym.physics.validation import check_choice, check_int, check_positive
+
+# Batches at least this large are stepped with threads over the batch axis
+# (measured in benchmarks/bench_core.py: below it thread start-up costs more than it saves).
+PARALLEL_MIN_ENVS = 64
+
+
+class ParticleSystem:
+    """A batch of ``num_envs`` independent systems of one ``model``.
+
+    Args:
+        model: the static description.
+        num_envs: batch size, >= 1.
+        integrator: a key of :data:`~particle_gym.physics.integrators.INTEGRATORS`.
+        parallel: ``True``/``False``, or ``"auto"`` (threads when num_envs >= PARALLEL_MIN_ENVS).
+        speed_limit: m/s; a system whose state turns non-finite or any of whose particles ends a
+            step faster than this is reported unhealthy by :meth:`step`.
+    """
+
+    def __init__(self, model: Model, num_envs: int = 1, integrator: str = "rk4",
+                 parallel: bool | str = "auto", speed_limit: float = math.inf):
+        self.model = model
+        self.num_envs = check_int("num_envs", num_envs, 1)
+        check_choice("integrator", integrator, INTEGRATORS)
+        self.integrator = integrator
+        self._method = INTEGRATORS[integrator].code
+        if parallel == "auto":
+            parallel = self.num_envs >= PARALLEL_MIN_ENVS
+        check_choice("parallel", parallel, (True, False))
+        self._advance = kernels.advance_batch_parallel if parallel else kernels.advance_batch
+        self.speed_limit = float("inf") if speed_limit == math.inf else check_positive(
+            "speed_limit", speed_limit)
+        n, d = model.num_particles, model.dim
+        shape = (self.num_envs, n, d)
+        self.x = np.empty(shape)
+        self.v = np.empty(shape)
+        self.t = np.zeros(self.num_envs)
+        self.control = np.zeros(shape)
+        self.x[:] = model.initial_position
+        self.v[:] = model.initial_velocity
+        self._params = model.kernel_arrays
+        self._walls = model.wall_arrays
+        self._scratch = kernels.new_scratch(self.num_envs, n, d)
+        self.contacts = np.zeros(self.num_envs, dtype=np.int64)
+        self.healthy = np.ones(self.num_envs, dtype=np.bool_)
+        self._force = np.zeros(shape)
+        self._accel = np.zeros(shape)
+
+    # --- the handout's solver interface -------------------------------------------------------
+
+    @property
+    def dim(self) -> int:
+        """Phase-space dimension of one system: 2 n d."""
+        return 2 * self.x.shape[1] * self.x.shape[2]
+
+    def get_state(self) -> np.ndarray:
+        """Copy of the phase-space state, (num_envs, 2 n d): ``[x.ravel(), v.ravel()]`` per system."""
+        b = self.num_envs
+        return np.concatenate([self.x.reshape(b, -1), self.v.reshape(b, -1)], axis=1)
+
+    def set_state(self, y, t=None) -> None:
+        """Set the phase-space state from ``y`` (num_envs, 2 n d), or (2 n d,) for one system."""
+        y = np.asarray(y, dtype=np.float64).reshape(self.num_envs, self.dim)
+        half = self.dim // 2
+        self.x[:] = y[:, :half].reshape(self.x.shape)
+        self.v[:] = y[:, half:].reshape(self.v.shape)
+        if t is not None:
+            self.t[:] = t
+
+    def deriv_eval(self, y=None, t=None) -> np.ndarray:
+        """dy/dt = [v, f/m] at ``y`` (num_envs, 2 n d) or (2 n d,), or at the current state.
+
+        Runs the derivEval loop of the handout: clear the force accumulators, let every force
+        object add its contribution (with the current ``control``), gather ``[v, f/m]``.
+        Returns an array of the shape of ``y``.
+        """
+        if y is None:
+            x, v = self.x, self.v
+            out_shape = (self.num_envs, self.dim)
+        else:
+            y = np.asarray(y, dtype=np.float64)
+            out_shape = y.shape
+            y2 = y.reshape(self.num_envs, self.dim)
+            half = self.dim // 2
+            x = np.ascontiguousarray(y2[:, :half]).reshape(self.x.shape)
+            v = np.ascontiguousarray(y2[:, half:]).reshape(self.v.shape)
+        times = self.t if t is None else np.broadcast_to(
+            np.asarray(t, dtype=np.float64), (self.num_envs,)).copy()
+        kernels.batch_accelerations(x, v, times, self.control, self._params, self._force,
+                                    self._accel)
+        b = self.num_envs
+        return np.concatenate([v.reshape(b, -1), self._accel.reshape(b, -1)], axis=1).reshape(
+            out_shape)
+
+    # --- the package's own integrators -----------------------------------------------------------
+
+    def step(self, h: float, num_substeps: int = 1) -> None:
+        """Advance every system by ``num_substeps`` substeps of ``h`` seconds.
+
+        Collisions are resolved after every substep. Afterwards ``self.contacts`` (num_envs,)
+        holds each system's wall impacts during this call and ``self.healthy`` (num_envs,) whether
+        its state is finite with all speeds <= ``speed_limit``. ``h`` and ``num_substeps`` are
+        trusted here (the hot path); callers validate them once.
+        """
+        self._advance(self._method, self.x, self.v, self.t, self.control, h, num_substeps,
+                      self._params, self._walls, self._scratch, self.speed_limit, self.contacts,
+                      self.healthy)
+
+    def energy(self) -> np.ndarray:
+        """(num_envs, 3) J: kinetic, gravitational (+ attractor) potential, spring potential."""
+        out = np.empty((self.num_envs, 3))
+        kernels.batch_energy(self.x, self.v, self._params, out)
+        return out
