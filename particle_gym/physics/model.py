@@ -46,8 +46,8 @@ class Model:
         spring_stiffness: (n_springs,) N/m.
         spring_damping: (n_springs,) N s/m.
         attractor_center: (n_attractors, d) m.
-        attractor_strength: (n_attractors,) m^3/s^2; f_i = -s m_i (x_i - c) / (|x_i - c|^2 + e^2)^1.5,
-            s > 0 attracts, s < 0 repels.
+        attractor_strength: (n_attractors,) m^3/s^2;
+            f_i = -s m_i (x_i - c) / (|x_i - c|^2 + e^2)^1.5, s > 0 attracts, s < 0 repels.
         attractor_softening: (n_attractors,) m, e above (keeps the field finite at the centre).
         wind_base: (n_winds, d) N, constant part of a uniform time-dependent force.
         wind_amplitude: (n_winds, d) N; f_i = base + amplitude sin(omega t + phase).
@@ -101,7 +101,7 @@ class Model:
 
     @property
     def kernel_arrays(self) -> tuple:
-        """The arrays the compiled kernels read, as one tuple (see ``kernels.accumulate_forces``)."""
+        """The arrays the compiled kernels read, as one tuple (``kernels.accumulate_forces``)."""
         return (
             self.particle_mass, self.particle_inv_mass, self.gravity, self.drag_coefficient,
             self.spring_ij, self.spring_rest_length, self.spring_stiffness, self.spring_damping,
@@ -146,9 +146,13 @@ class ModelBuilder:
 
     def add_particle(self, position, mass: float, velocity=None) -> int:
         """Add a particle at ``position`` (d,) m with ``mass`` kg; returns its index."""
-        self._mass.append(check_positive("mass", mass))
-        self._x.append(self._vector("position", position))
-        self._v.append(np.zeros(self.dim) if velocity is None else self._vector("velocity", velocity))
+        # validate everything before appending, so a rejected particle leaves no partial entry
+        m = check_positive("mass", mass)
+        x = self._vector("position", position)
+        v = np.zeros(self.dim) if velocity is None else self._vector("velocity", velocity)
+        self._mass.append(m)
+        self._x.append(x)
+        self._v.append(v)
         return len(self._mass) - 1
 
     def add_spring(self, i: int, j: int, stiffness: float, damping: float = 0.0,
@@ -211,7 +215,8 @@ class ModelBuilder:
         n = self._vector("wall normal", normal)
         norm = float(np.linalg.norm(n))
         if not norm > 1e-12:
-            raise ValueError(f"wall normal must be a non-zero vector (|normal| > 1e-12), got {normal!r}")
+            raise ValueError(
+                f"wall normal must be a non-zero vector (|normal| > 1e-12), got {normal!r}")
         kr = check_real("restitution", restitution, 0.0, 1.0)
         self._walls.append((p, n / norm, kr))
 
@@ -220,7 +225,8 @@ class ModelBuilder:
         lo = self._vector("box lower", lower)
         hi = self._vector("box upper", upper)
         if not np.all(hi > lo):
-            raise ValueError(f"box upper must exceed box lower on every axis, got lower={lo}, upper={hi}")
+            raise ValueError(
+                f"box upper must exceed box lower on every axis, got lower={lo}, upper={hi}")
         for axis in range(self.dim):
             e = np.zeros(self.dim)
             e[axis] = 1.0

@@ -27,7 +27,10 @@ def check_finite_array(name: str, value, shape: tuple | None = None) -> np.ndarr
 def check_real(name: str, value, low: float = -math.inf, high: float = math.inf,
                low_open: bool = False, high_open: bool = False) -> float:
     """Return ``value`` as a float in the interval given by ``low``, ``high`` and openness flags."""
-    interval = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+    # an infinite bound is never attained (non-finite values are rejected): show it open
+    left = "(" if low_open or math.isinf(low) else "["
+    right = ")" if high_open or math.isinf(high) else "]"
+    interval = f"{left}{low:g}, {high:g}{right}"
     try:
         number = float(value)
     except (TypeError, ValueError) as exc:
@@ -53,7 +56,7 @@ def check_nonnegative(name: str, value) -> float:
 
 def check_int(name: str, value, low: int, high: int | None = None) -> int:
     """An integer in [low, high] (high=None: unbounded)."""
-    interval = f"[{low}, {'inf' if high is None else high}]"
+    interval = f"[{low}, inf)" if high is None else f"[{low}, {high}]"
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         raise ValueError(f"{name} must be an integer in {interval}, got {value!r}")
     if value < low or (high is not None and value > high):
