@@ -17,7 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 from gymnasium import spaces
 
-from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
+from particle_gym.envs import step_kernel
+from particle_gym.envs.step_kernel import is_all_finite
+from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem, kernels
+from particle_gym.physics.system import PARALLEL_MIN_ENVS
 from particle_gym.physics.validation import (
     check_choice,
     check_int,
@@ -83,7 +86,8 @@ class ChainParams:
         chain_length = (self.n_particles - 1) * self.rest_length
         if chain_length >= box[0]:
             raise InvalidArgumentError(
-                f"rest_length * (n_particles - 1) must be < box_size[0] = {box[0]:g} m so the chain "
+                f"rest_length * (n_particles - 1) must be < box_size[0] = {box[0]:g} m so the "
+                "chain "
                 f"starts straight inside the box, got {chain_length:g} m")
         check_positive("ctrl_dt", self.ctrl_dt)
         check_int("substeps", self.substeps, 1, 100_000)
@@ -153,17 +157,26 @@ class ChainBatch:
         self.action_dim = self.n_actuated * d
         self.h = p.ctrl_dt / p.substeps
         self.speed_limit = self._speed_limit()
-        self.system = ParticleSystem(self.model, num_envs, p.integrator, speed_limit=self.speed_limit)
+        self.system = ParticleSystem(self.model, num_envs, p.integrator)
         self.single_action_space = spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
         # Finite bounds: positions stay in the box (collisions), speeds stay <= speed_limit
         # (a faster state is diverged and is never returned).
         low, high = self._observation_bounds()
         self.single_observation_space = spaces.Box(low, high, dtype=np.float64)
+        # step buffers, allocated once
+        self._action_shape = (num_envs, self.action_dim)
         self._x_before = np.empty_like(self.system.x)
         self._v_before = np.empty_like(self.system.v)
-        self.last_action = np.zeros((num_envs, self.action_dim))
+        self.last_action = np.zeros(self._action_shape)
+        self._contacts = np.zeros(num_envs, dtype=np.int64)
+        self._diverged = np.zeros(num_envs, dtype=np.bool_)
+        self._energy = np.zeros((num_envs, 3))
+        self.energy_budget = np.zeros(num_envs)
+        self.energy_slack = self._energy_slack()
+        parallel = num_envs >= PARALLEL_MIN_ENVS
+        self._step_kernel = step_kernel.step_batch_parallel if parallel else step_kernel.step_batch
 
-    # --- limits ------------------------------------------------------------------------------------
+    # --- limits ----------
 
     def _speed_limit(self) -> float:
         """Speed (m/s) beyond which a state is called diverged.
@@ -174,8 +187,17 @@ class ChainBatch:
         """
         p = self.params
         diag = float(np.linalg.norm(p.box_size))
-        a_max = p.gravity + p.max_force / p.particle_mass + 2 * p.spring_stiffness * diag / p.particle_mass
+        a_max = (p.gravity + p.max_force / p.particle_mass
+                 + 2 * p.spring_stiffness * diag / p.particle_mass)
         return 10.0 * math.sqrt(2.0 * a_max * diag) + 1.0
+
+    def _energy_slack(self) -> float:
+        """J: allowance over the energy budget for integration error. The work of lifting the
+        whole chain the box height plus one box diagonal of control work (and 1 mJ)."""
+        p = self.params
+        diag = float(np.linalg.norm(p.box_size))
+        return (p.n_particles * p.particle_mass * p.gravity * p.box_size[1]
+                + self.n_actuated * p.max_force * diag + 1e-3)
 
     def _observation_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         n = self.params.n_particles
@@ -187,7 +209,7 @@ class ChainBatch:
     def _task_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return np.zeros(0), np.zeros(0)
 
-    # --- task hooks ----------------------------------------------------------------------------------
+    # --- task hooks ----------
 
     def _check_options(self, options: dict | None) -> None:
         """Validate reset ``options`` before anything is changed (raise ``ValueError``)."""
@@ -202,7 +224,7 @@ class ChainBatch:
         """Return (reward (num_envs,), terminated (num_envs,), info dict of (num_envs,) arrays)."""
         raise NotImplementedError
 
-    # --- the batch API used by both envs ----------------------------------------------------------------
+    # --- the batch API used by both envs ----------
 
     def initial_chain(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """A random starting chain (x, v), each (n, d): the straight chain at ``start_height``
@@ -227,45 +249,48 @@ class ChainBatch:
         self.system.t[env_index] = 0.0
         self.last_action[env_index] = 0.0
         self._reset_task(env_index, rng, options)
+        self._restart_energy_budget(env_index)
+
+    def _restart_energy_budget(self, env_index: int) -> None:
+        sys, i = self.system, env_index
+        kernels.batch_energy(sys.x[i:i + 1], sys.v[i:i + 1], sys._params, self._energy[i:i + 1])
+        self.energy_budget[i] = self._energy[i].sum()
 
     def check_action(self, action) -> np.ndarray:
-        """(num_envs, action_dim) float64 copy of ``action`` clipped to [-1, 1].
+        """``action`` as a (num_envs, action_dim) float64 array (clipping happens in the step).
 
         Raises ``ValueError`` on a wrong shape or a non-finite entry; nothing is changed then.
         """
         a = np.asarray(action, dtype=np.float64)
-        expected = (self.num_envs, self.action_dim)
-        if a.shape != expected:
+        if a.shape != self._action_shape:
             if self.num_envs == 1 and a.shape == (self.action_dim,):
-                a = a.reshape(expected)
+                a = a.reshape(self._action_shape)
             else:
-                want = (self.action_dim,) if self.num_envs == 1 else expected
+                want = (self.action_dim,) if self.num_envs == 1 else self._action_shape
                 raise ValueError(f"action must have shape {want}, got shape {a.shape}")
-        if not np.isfinite(a).all():
+        if not is_all_finite(a):
             raise ValueError(f"action must be finite, got {action!r}")
-        return np.clip(a, -1.0, 1.0)
+        return a
 
     def step(self, action: np.ndarray):
-        """Apply ``action`` (num_envs, action_dim) in [-1, 1], advance ctrl_dt, score.
+        """Apply ``action`` (num_envs, action_dim), clipped to [-1, 1], advance ctrl_dt, score.
 
-        A system that turned non-finite or too fast is put back to its state before the step and
-        reported ``diverged`` (and terminated). Returns (obs, reward, terminated, info).
+        One compiled call (``step_kernel.step_batch``) maps the action to control forces, runs the
+        integrator with collisions, and puts a system that turned non-finite or too fast back to its
+        state before the step, reporting it ``diverged`` (and terminated).
+        Returns (obs, reward, terminated, info), each leading with the batch axis.
         """
         p = self.params
         sys = self.system
-        sys.control[:, self.actuated_index, :] = (p.max_force * action).reshape(
-            self.num_envs, self.n_actuated, p.dim)
-        self._x_before[:] = sys.x
-        self._v_before[:] = sys.v
-        sys.step(self.h, p.substeps)
-        diverged = ~sys.healthy
-        if diverged.any():
-            sys.x[diverged] = self._x_before[diverged]
-            sys.v[diverged] = self._v_before[diverged]
-        self.last_action[:] = action
-        reward, terminated, info = self._reward(action)
-        info["energy"] = sys.energy().sum(axis=1)
-        info["n_contacts"] = sys.contacts.copy()
+        self._step_kernel(sys._method, sys.x, sys.v, sys.t, sys.control, action,
+                          self.actuated_index, p.max_force, self.h, p.substeps, sys._params,
+                          sys._walls, sys._scratch, self.speed_limit, self.energy_slack,
+                          self._x_before, self._v_before, self.last_action, self._contacts,
+                          self._diverged, self._energy, self.energy_budget)
+        reward, terminated, info = self._reward(self.last_action)
+        diverged = self._diverged.copy()
+        info["energy"] = self._energy.sum(axis=1)
+        info["n_contacts"] = self._contacts.copy()
         info["diverged"] = diverged
         return self.observe(), reward, terminated | diverged, info
 
@@ -277,10 +302,11 @@ class ChainBatch:
             [sys.x.reshape(b, -1), sys.v.reshape(b, -1), self._task_observation()], axis=1)
 
     def reset_info(self) -> dict:
-        return {"energy": self.system.energy().sum(axis=1), "substeps": np.full(
-            self.num_envs, self.params.substeps)}
+        """Info of a reset: ``energy`` (J) and the ``substeps`` per step in use."""
+        return {"energy": self._energy.sum(axis=1),
+                "substeps": np.full(self.num_envs, self.params.substeps)}
 
-    # --- state access (the handout's get/set state, per env) ------------------------------------
+    # --- state access (the handout's get/set state, per env) ----------
 
     def get_state(self, env_index: int) -> tuple[np.ndarray, np.ndarray]:
         return self.system.x[env_index].copy(), self.system.v[env_index].copy()
@@ -300,6 +326,7 @@ class ChainBatch:
                 f"x must lie inside the box [{self.box_lower}, {self.box_upper}] m, got {xs!r}")
         self.system.x[env_index] = xs
         self.system.v[env_index] = vs
+        self._restart_energy_budget(env_index)
 
 
 @dataclass(frozen=True)

@@ -46,6 +46,9 @@ def merge_infos(step_info: dict, step_mask: np.ndarray, other: dict, other_mask:
     return out
 
 
+VALID_AUTORESET = (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP)
+
+
 class ChainVectorEnv(VectorEnv):
     """A batch of ``num_envs`` chain envs stepped together; takes the single env's arguments.
 
@@ -76,11 +79,11 @@ class ChainVectorEnv(VectorEnv):
         try:
             self.autoreset_mode = AutoresetMode(autoreset_mode)
         except ValueError:
+            self.autoreset_mode = None
+        if self.autoreset_mode not in VALID_AUTORESET:
             raise InvalidArgumentError(
-                f"autoreset_mode must be one of {[AutoresetMode.NEXT_STEP.value, AutoresetMode.SAME_STEP.value]}, "
-                f"got {autoreset_mode!r}") from None
-        if self.autoreset_mode == AutoresetMode.DISABLED:
-            raise InvalidArgumentError("autoreset_mode must be NEXT_STEP or SAME_STEP, got DISABLED")
+                f"autoreset_mode must be one of {[m.value for m in VALID_AUTORESET]}, "
+                f"got {autoreset_mode!r}")
         if render_mode == "human":
             raise InvalidArgumentError(
                 "render_mode must be None or 'rgb_array' for a vector env, got 'human'")
