@@ -72,7 +72,8 @@ class ChainRenderer:
         particle_radius: px.
 
     pygame has one display, so at most one ``"human"`` renderer should be open at a time; ``close``
-    closes the window (``pygame.display.quit``).
+    closes the window (``pygame.display.quit``). A renderer pickles as its arguments: unpickling
+    builds a new one (and, for ``"human"``, opens a window in the new process).
     """
 
     def __init__(self, batch: ChainBatch, render_mode: str, fps: float):
@@ -117,6 +118,11 @@ class ChainRenderer:
             self._window = pygame.display.set_mode((width, height))
             pygame.display.set_caption(f"particle_gym: {type(batch).__name__}")
             self._clock = pygame.time.Clock()
+
+    def __reduce__(self):
+        # pygame surfaces and modules do not pickle: a copy is a new renderer of the (copied) batch,
+        # so an env that has rendered still pickles (subprocess vector envs, deepcopy)
+        return (type(self), (self.batch, self.render_mode, self.fps))
 
     # --- geometry -------------------------------------------------------------------------------
 
