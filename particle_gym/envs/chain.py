@@ -110,7 +110,10 @@ class ChainReachEnv(ChainEnv):
 
     ## Observation Space
 
-    ``Box(-inf, inf, (4 n dim + ... ,), float64)``; n = ``n_particles``, d = ``dim``:
+    ``Box(low, high, (2 n d + 2 d,), float64)``; n = ``n_particles``, d = ``dim``. The bounds are
+    finite and hold: positions lie in the box (collisions put them back), speeds stay below the
+    divergence speed limit ``env.unwrapped.batch.speed_limit`` (m/s; a faster state is never
+    returned, see Episode End).
 
     | index                    | observation                                  | unit |
     |--------------------------|----------------------------------------------|------|
@@ -206,7 +209,7 @@ class ChainBounceEnv(ChainEnv):
 
     ## Observation Space
 
-    ``Box(-inf, inf, (2 n d + 3,), float64)``:
+    ``Box(low, high, (2 n d + 3,), float64)``, finite bounds as in :class:`ChainReachEnv`:
 
     | index            | observation                              | unit |
     |------------------|------------------------------------------|------|
