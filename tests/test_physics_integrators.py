@@ -267,3 +267,40 @@ def test_solve_ivp_drives_the_interface_and_agrees_with_rk4(chain_builder, dim):
     # difference at the level of DOP853's own tolerance (measured ~5e-11)
     extrapolated = (16.0 * finals[1600] - finals[800]) / 15.0
     assert np.abs(extrapolated - y_ref).max() < 1e-9
+
+
+# ------------------------------------------------------------------------------------------------
+# A batch is a loop of single systems, bit for bit.
+
+@pytest.mark.parametrize("parallel", [False, True])
+@pytest.mark.parametrize("method", list(INTEGRATORS))
+def test_batch_equals_loop_of_single_systems_bitwise(chain_builder, rng, method, parallel):
+    model = chain_builder(2, 5).finalize()  # every force type and a box
+    num_envs = 6
+    batch = ParticleSystem(model, num_envs, method, parallel=parallel, speed_limit=50.0)
+    # a different state, time and control per env; fast enough that walls are hit
+    batch.x[:] += rng.normal(0.0, 0.1, batch.x.shape)
+    batch.v[:] = rng.normal(0.0, 4.0, batch.v.shape)
+    batch.t[:] = rng.uniform(0.0, 1.0, num_envs)
+    batch.control[:] = rng.normal(0.0, 0.3, batch.control.shape)
+    batch.v[-1] *= 30.0  # the last env goes over the speed limit
+    singles = []
+    for e in range(num_envs):
+        single = ParticleSystem(model, 1, method, parallel=False, speed_limit=50.0)
+        single.x[0], single.v[0], single.t[0] = batch.x[e], batch.v[e], batch.t[e]
+        single.control[0] = batch.control[e]
+        singles.append(single)
+    contacts = 0
+    for _ in range(5):
+        batch.step(2e-3, 7)
+        for single in singles:
+            single.step(2e-3, 7)
+        for e, single in enumerate(singles):
+            for name in ("x", "v", "t", "contacts", "healthy"):
+                np.testing.assert_array_equal(getattr(batch, name)[e], getattr(single, name)[0],
+                                              err_msg=f"{name}, env {e}", strict=True)
+        contacts += int(batch.contacts.sum())
+    assert contacts > 0  # the comparison covers wall impacts too
+    assert not batch.healthy[-1] and batch.healthy[:-1].all()
+    # the envs really differ from one another
+    assert len({batch.x[e].tobytes() for e in range(num_envs)}) == num_envs
