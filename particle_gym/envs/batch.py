@@ -57,7 +57,7 @@ class ChainParams:
     ctrl_dt: float = 0.05
     substeps: int = 5
     integrator: str = "rk4"
-    max_force: float = 3.0
+    max_force: float = 1.5
     actuated: str = "all"
     reset_noise_scale: float = 0.05
 

@@ -168,7 +168,7 @@ class ChainReachEnv(ChainEnv):
     | ctrl_dt           | float       | 0.05         | s      | simulated time per step (action)                     |
     | substeps          | int         | 5            | -      | integrator substeps per step                         |
     | integrator        | str         | "rk4"        | -      | "euler", "semi_implicit_euler", "midpoint", "rk4", "verlet" |
-    | max_force         | float       | 3.0          | N      | force on an actuated particle at action 1            |
+    | max_force         | float       | 1.5          | N      | force on an actuated particle at action 1            |
     | actuated          | str         | "all"        | -      | "all" particles, or "head" (particle 0 only)         |
     | reset_noise_scale | float       | 0.05         | m, m/s | half-width of the uniform reset noise                |
     | success_radius    | float       | 0.1          | m      | tail-to-target distance counted as success           |
