@@ -264,8 +264,9 @@ def test_solve_ivp_drives_the_interface_and_agrees_with_rk4(chain_builder, dim):
     # ... at |y| ~ 10 it is below 1e-7 at h = 1/800 s ...
     assert errors[-1] < 1e-7
     # ... and Richardson extrapolation (16 y_{h/2} - y_h)/15 cancels the h^4 term, leaving a
-    # difference at the level of DOP853's own tolerance (measured ~5e-11)
+    # difference at the level of DOP853's own tolerance (measured 2.8e-11 in 2-D and 3-D)
     extrapolated = (16.0 * finals[1600] - finals[800]) / 15.0
+    print(f"Richardson-extrapolated rk4 vs DOP853: {np.abs(extrapolated - y_ref).max():.2e}")
     assert np.abs(extrapolated - y_ref).max() < 1e-9
 
 
