@@ -36,5 +36,9 @@ INTEGRATORS: dict[str, IntegratorInfo] = {
     "semi_implicit_euler": IntegratorInfo(kernels.SEMI_IMPLICIT_EULER, 1, 1, 2.0),
     "midpoint": IntegratorInfo(kernels.MIDPOINT, 2, 2, 0.0),
     "rk4": IntegratorInfo(kernels.RK4, 4, 4, 2.0 * math.sqrt(2.0)),
+    # order 2 also with velocity-dependent forces: they are evaluated at v + h a (kernels.py)
     "verlet": IntegratorInfo(kernels.VERLET, 2, 1, 2.0),
+    # linearised backward Euler: one force evaluation plus one Jacobian assembly and one
+    # symmetric positive definite solve per substep; stable at every h (A-stable, L-stable)
+    "implicit_euler": IntegratorInfo(kernels.IMPLICIT_EULER, 1, 1, math.inf),
 }

@@ -11,6 +11,11 @@ The derivative evaluation follows the handout's derivEval loop: clear the force 
 let each force object add its contribution, gather ``[v, f/m]``. For a particle system the
 position part of the derivative is the velocity itself, so ``accelerations`` returns only
 ``a = f/m``; the integrators read ``dx/dt = v`` straight from their stage velocities.
+
+``advance_system`` holds one branch per integrator: the explicit ones (euler, semi-implicit
+euler, midpoint, rk4, velocity Verlet) and ``implicit_euler_substep``, the linearised backward
+Euler of Baraff & Witkin with analytic spring and drag Jacobians, solved in O(n) for a chain.
+After every substep ``collide_substep`` resolves the walls.
 """
 
 from __future__ import annotations
@@ -29,8 +34,16 @@ VERLET = 4
 IMPLICIT_EULER = 5
 
 # Scratch slots, each (n, d), in ``scratch[env, slot]``.
-_F, _X0, _V0, _XT, _VT, _ACC_X, _ACC_V, _A, _A2 = range(9)
-NUM_SCRATCH_SLOTS = 9
+_F, _X0, _V0, _XT, _VT, _ACC_X, _ACC_V, _A, _A2, _V_START = range(10)
+NUM_SCRATCH_SLOTS = 10
+# implicit_euler reuses slots the explicit methods use: f0 in _F, the right-hand side (then the
+# solution dv) in _IMP_RHS, the forward-eliminated right-hand side g in _IMP_G, and for a chain
+# the d x d diagonal blocks in _IMP_D .. _IMP_D + d - 1 and the off-diagonal blocks in
+# _IMP_O .. _IMP_O + d - 1 (block i, entry [r, c] is scratch[slot + r, i, c]). Any other
+# spring graph stores the lower band of the matrix from _IMP_BAND on: d (b + 1) slots for a
+# block bandwidth b (see ``scratch_slots``).
+_IMP_RHS, _IMP_G, _IMP_D, _IMP_O = 1, 2, 3, 6
+_IMP_BAND = NUM_SCRATCH_SLOTS
 
 # Below this spring length (m) the spring direction is undefined and the spring adds no force.
 SPRING_MIN_LENGTH = 1e-12
@@ -136,6 +149,306 @@ def collide(x, v, walls):
     return contacts
 
 
+# Where walls meet at less than 90 degrees, moving a particle onto one wall can put it behind
+# another; ``collide_substep`` then repeats the pass (alternating projections onto the walls'
+# half-spaces converge) until no particle is deeper than PENETRATION_TOLERANCE behind a wall.
+MAX_COLLISION_PASSES = 64
+PENETRATION_TOLERANCE = 1e-12  # m; a projection leaves a round-off depth of ~1e-16 |x|
+# Resting contact: an inbound speed at the start of a substep up to this fraction of the
+# substep's inbound velocity change counts as none (the round-off left by a k_r = 0 response).
+RESTING_FRACTION = 1e-6
+
+
+@njit(cache=True)
+def collide_substep(x, v, v_start, walls):
+    """Collisions at the end of a substep: ``collide`` plus a resting-contact rule, then repeated
+    position passes until no particle is behind a wall.
+
+    ``v_start`` (n, d) is the velocity at the start of the substep. Detection and penetration
+    fix as in ``collide``. Response: a real impact keeps the handout's V' = V_T - k_r V_N.
+    Resting contact gets k_r = 0, V' = V_T: a particle heading into the wall now that was not
+    heading into it at the start of the substep, N.V_start >= RESTING_FRACTION N.(V - V_start)
+    (only this substep's forces drove it in: a chain lying on the floor, pressed by gravity).
+    Without the rule such a particle is thrown back at k_r g h after every substep and hops
+    (jitter, a contact every substep) instead of lying still; with it a bounce sequence ends
+    when the ball's flight between impacts becomes shorter than a substep.
+    Returns the number of contacts (resting ones included).
+    """
+    point, normal, restitution, eps = walls
+    n, d = x.shape
+    contacts = 0
+    for w in range(normal.shape[0]):
+        for i in range(n):
+            depth = 0.0
+            vn = 0.0
+            vsn = 0.0
+            for k in range(d):
+                depth += (x[i, k] - point[w, k]) * normal[w, k]
+                vn += v[i, k] * normal[w, k]
+                vsn += v_start[i, k] * normal[w, k]
+            if depth < eps:
+                if vn < 0.0:
+                    # V' = V - (1 + k_r)(N.V) N, with k_r = 0 for resting contact
+                    kr = 0.0 if vsn >= RESTING_FRACTION * (vn - vsn) else restitution[w]
+                    impulse = (1.0 + kr) * vn
+                    for k in range(d):
+                        v[i, k] -= impulse * normal[w, k]
+                    contacts += 1
+                if depth < 0.0:
+                    for k in range(d):
+                        x[i, k] -= depth * normal[w, k]
+    if normal.shape[0] < 2:
+        return contacts
+    for _ in range(MAX_COLLISION_PASSES):
+        penetrating = False
+        for w in range(normal.shape[0]):
+            for i in range(n):
+                depth = 0.0
+                vn = 0.0
+                for k in range(d):
+                    depth += (x[i, k] - point[w, k]) * normal[w, k]
+                    vn += v[i, k] * normal[w, k]
+                if depth < -PENETRATION_TOLERANCE:
+                    penetrating = True
+                    if vn < 0.0:
+                        impulse = (1.0 + restitution[w]) * vn
+                        for k in range(d):
+                            v[i, k] -= impulse * normal[w, k]
+                        contacts += 1
+                    for k in range(d):
+                        x[i, k] -= depth * normal[w, k]
+        if not penetrating:
+            break
+    return contacts
+
+
+# --- implicit Euler (Baraff & Witkin, "Large Steps in Cloth Simulation", 1998) ----------------
+
+def spring_bandwidth(spring_ij: np.ndarray) -> int:
+    """Block bandwidth b = max |i - j| over the springs (0 without springs); b <= 1 is a chain."""
+    if spring_ij.shape[0] == 0:
+        return 0
+    return int(np.abs(spring_ij[:, 0] - spring_ij[:, 1]).max())
+
+
+def scratch_slots(method: int, spring_ij: np.ndarray, dim: int) -> int:
+    """Scratch slots ``advance_system`` needs: NUM_SCRATCH_SLOTS, except implicit_euler on a
+    spring graph that is not a chain, whose banded matrix takes d (b + 1) more slots."""
+    b = spring_bandwidth(spring_ij)
+    if method == IMPLICIT_EULER and b > 1:
+        return _IMP_BAND + dim * (b + 1)
+    return NUM_SCRATCH_SLOTS
+
+
+@njit(cache=True)
+def _spring_band(spring_ij):
+    b = 0
+    for s in range(spring_ij.shape[0]):
+        b = max(b, abs(spring_ij[s, 0] - spring_ij[s, 1]))
+    return b
+
+
+@njit(cache=True)
+def _implicit_rhs_and_springs(x, v, t, ctrl, h, params, scratch, band):
+    """Fill rhs = h (f0 + h df/dx v0) and the matrix A = M - h df/dv - h^2 df/dx.
+
+    Spring s between a and b, l = x_a - x_b, L = |l|, u = l/L (df_a/dx_a = -K_s, df_a/dv_a = -C_s):
+      K_s = ks [alpha I + (1 - alpha) u u^T],  alpha = max(0, 1 - r/L)   (elastic part; the exact
+            Jacobian has alpha = 1 - r/L, negative in compression: clamped so K_s stays PSD),
+      C_s = kd u u^T                                   (the damping force's d/dx is left out),
+    and with H_s = h C_s + h^2 K_s the spring adds H_s to blocks (a, a), (b, b) and -H_s to
+    (a, b), (b, a). A spring shorter than SPRING_MIN_LENGTH adds nothing (as in the force).
+    Drag adds h k_drag I to every diagonal block. ``band`` <= 1: block-tridiagonal storage,
+    else the lower band of half-bandwidth p = d (band + 1) - 1 from slot _IMP_BAND.
+    """
+    (mass, _inv_mass, _gravity, drag, spring_ij, rest, ks, kd,
+     _ac, _as, _ae, _wb, _wa, _ww, _wp) = params
+    n, d = x.shape
+    f = scratch[_F]
+    rhs = scratch[_IMP_RHS]
+    accumulate_forces(x, v, t, ctrl, params, f)
+    c_drag = 0.0
+    for q in range(drag.shape[0]):
+        c_drag += drag[q]
+    chain = band <= 1
+    width = d * (band + 1)
+    if chain:
+        bnd = scratch[_IMP_D:_IMP_D + 1].reshape((1, n * d))  # unused; keeps the type defined
+        for r in range(d):
+            for i in range(n):
+                for c in range(d):
+                    scratch[_IMP_D + r, i, c] = 0.0
+                    scratch[_IMP_O + r, i, c] = 0.0
+        for i in range(n):
+            for r in range(d):
+                scratch[_IMP_D + r, i, r] = mass[i] + h * c_drag
+    else:
+        bnd = scratch[_IMP_BAND:_IMP_BAND + width].reshape((width, n * d))
+        bnd[:, :] = 0.0
+        for i in range(n):
+            for r in range(d):
+                bnd[0, i * d + r] = mass[i] + h * c_drag
+    for i in range(n):
+        for k in range(d):
+            rhs[i, k] = h * f[i, k]
+    for s in range(spring_ij.shape[0]):
+        a = spring_ij[s, 0]
+        b = spring_ij[s, 1]
+        length2 = 0.0
+        ldv = 0.0
+        for k in range(d):
+            lk = x[a, k] - x[b, k]
+            length2 += lk * lk
+            ldv += lk * (v[a, k] - v[b, k])
+        length = math.sqrt(length2)
+        if length <= SPRING_MIN_LENGTH:
+            continue
+        alpha = max(0.0, 1.0 - rest[s] / length)
+        # rhs: h^2 df/dx v0 = -h^2 K_s (v_a - v_b) on a, + on b
+        for k in range(d):
+            kv = ks[s] * (alpha * (v[a, k] - v[b, k])
+                          + (1.0 - alpha) * (x[a, k] - x[b, k]) * ldv / length2)
+            rhs[a, k] -= h * h * kv
+            rhs[b, k] += h * h * kv
+        # H_s[r, c] = beta delta_rc + gam l_r l_c
+        beta = h * h * ks[s] * alpha
+        gam = (h * kd[s] + h * h * ks[s] * (1.0 - alpha)) / length2
+        lo = min(a, b)
+        hi = max(a, b)
+        for r in range(d):
+            lr = x[a, r] - x[b, r]
+            for c in range(d):
+                hrc = gam * lr * (x[a, c] - x[b, c])
+                if r == c:
+                    hrc += beta
+                if chain:
+                    scratch[_IMP_D + r, a, c] += hrc
+                    scratch[_IMP_D + r, b, c] += hrc
+                    scratch[_IMP_O + r, lo, c] -= hrc  # block (lo, lo + 1)
+                else:
+                    if r >= c:  # lower triangle of the diagonal blocks
+                        bnd[r - c, a * d + r] += hrc
+                        bnd[r - c, b * d + r] += hrc
+                    bnd[(hi - lo) * d + r - c, hi * d + r] -= hrc  # block (hi, lo)
+
+
+@njit(cache=True)
+def _invert_block(scratch, slot, i, d):
+    """In-place Gauss-Jordan inverse of the SPD block ``scratch[slot + r, i, c]`` (no pivoting
+    needed: the pivots of an SPD matrix are positive)."""
+    for p in range(d):
+        inv = 1.0 / scratch[slot + p, i, p]
+        scratch[slot + p, i, p] = 1.0
+        for c in range(d):
+            scratch[slot + p, i, c] *= inv
+        for r in range(d):
+            if r != p:
+                fac = scratch[slot + r, i, p]
+                scratch[slot + r, i, p] = 0.0
+                for c in range(d):
+                    scratch[slot + r, i, c] -= fac * scratch[slot + p, i, c]
+
+
+@njit(cache=True)
+def _solve_block_tridiagonal(scratch, n, d):
+    """Block Thomas on the SPD block-tridiagonal A: diagonal blocks D_i, blocks O_i at (i, i + 1)
+    and O_i^T at (i + 1, i). Solves A z = rhs in place, O(n d^4).
+
+    Forward: D'_i = D_i - O_{i-1}^T D'_{i-1}^-1 O_{i-1}, y_i = b_i - O_{i-1}^T g_{i-1},
+    g_i = D'_i^-1 y_i. Back: z_{n-1} = g_{n-1}, z_i = g_i - D'_i^-1 O_i z_{i+1}.
+    """
+    rhs = scratch[_IMP_RHS]
+    g = scratch[_IMP_G]
+    for i in range(n):
+        if i > 0:
+            for r in range(d):
+                for c in range(d):
+                    s = 0.0
+                    for p in range(d):
+                        for q in range(d):
+                            s += (scratch[_IMP_O + p, i - 1, r] * scratch[_IMP_D + p, i - 1, q]
+                                  * scratch[_IMP_O + q, i - 1, c])
+                    scratch[_IMP_D + r, i, c] -= s
+            for r in range(d):
+                s = 0.0
+                for p in range(d):
+                    s += scratch[_IMP_O + p, i - 1, r] * g[i - 1, p]
+                rhs[i, r] -= s
+        _invert_block(scratch, _IMP_D, i, d)
+        for r in range(d):
+            s = 0.0
+            for c in range(d):
+                s += scratch[_IMP_D + r, i, c] * rhs[i, c]
+            g[i, r] = s
+    for r in range(d):
+        rhs[n - 1, r] = g[n - 1, r]
+    for i in range(n - 2, -1, -1):
+        for r in range(d):
+            s = 0.0
+            for p in range(d):
+                op = 0.0
+                for q in range(d):
+                    op += scratch[_IMP_O + p, i, q] * rhs[i + 1, q]
+                s += scratch[_IMP_D + r, i, p] * op
+            rhs[i, r] = g[i, r] - s
+
+
+@njit(cache=True)
+def _solve_banded_cholesky(scratch, n, d, band):
+    """Cholesky A = L L^T of the SPD matrix stored as its lower band (bnd[k, R] = A[R, R - k],
+    half-bandwidth p = d (band + 1) - 1), then L y = rhs, L^T z = y; in place, O(n d p^2)."""
+    width = d * (band + 1)
+    p = width - 1
+    size = n * d
+    bnd = scratch[_IMP_BAND:_IMP_BAND + width].reshape((width, size))
+    z = scratch[_IMP_RHS].reshape(size)
+    for j in range(size):
+        s = bnd[0, j]
+        for k in range(max(0, j - p), j):
+            s -= bnd[j - k, j] * bnd[j - k, j]
+        ljj = math.sqrt(s)
+        bnd[0, j] = ljj
+        for i in range(j + 1, min(size, j + p + 1)):
+            s = bnd[i - j, i]
+            for k in range(max(0, i - p), j):
+                s -= bnd[i - k, i] * bnd[j - k, j]
+            bnd[i - j, i] = s / ljj
+    for i in range(size):  # L y = b
+        s = z[i]
+        for k in range(max(0, i - p), i):
+            s -= bnd[i - k, i] * z[k]
+        z[i] = s / bnd[0, i]
+    for i in range(size - 1, -1, -1):  # L^T z = y
+        s = z[i]
+        for k in range(i + 1, min(size, i + p + 1)):
+            s -= bnd[k - i, k] * z[k]
+        z[i] = s / bnd[0, i]
+
+
+@njit(cache=True)
+def implicit_euler_substep(x, v, t, ctrl, h, params, scratch, band):
+    """One linearised backward-Euler substep (Baraff & Witkin 1998, eq. 6), in place on x, v.
+
+    (M - h df/dv - h^2 df/dx) dv = h (f0 + h df/dx v0);  v <- v0 + dv;  x <- x0 + h v.
+    df/dx, df/dv: the springs' and the drag's Jacobians (see ``_implicit_rhs_and_springs``);
+    gravity, wind and control have none; the attractor's is left out (its force is explicit,
+    in f0). ``band`` is ``spring_bandwidth``: <= 1 takes the O(n) block-tridiagonal solve,
+    larger the banded Cholesky (scratch needs ``scratch_slots`` slots). The matrix is symmetric
+    positive definite for every state, so the solve never fails and no step size is unstable.
+    """
+    n, d = x.shape
+    _implicit_rhs_and_springs(x, v, t, ctrl, h, params, scratch, band)
+    if band <= 1:
+        _solve_block_tridiagonal(scratch, n, d)
+    else:
+        _solve_banded_cholesky(scratch, n, d, band)
+    dv = scratch[_IMP_RHS]
+    for i in range(n):
+        for k in range(d):
+            v[i, k] += dv[i, k]
+            x[i, k] += h * v[i, k]
+
+
 @njit(cache=True)
 def _axpy(out, base, h, rate):
     """out = base + h * rate, elementwise over (n, d)."""
@@ -149,8 +462,10 @@ def _axpy(out, base, h, rate):
 def advance_system(method, x, v, t, ctrl, h, num_substeps, params, walls, scratch):
     """Advance one system by ``num_substeps`` substeps of ``h`` seconds, colliding after each.
 
-    ``x, v`` (n, d) are updated in place; ``scratch`` is (NUM_SCRATCH_SLOTS, n, d).
-    Returns (new time, number of wall impacts).
+    ``x, v`` (n, d) are updated in place; ``scratch`` is (NUM_SCRATCH_SLOTS, n, d), or
+    (``scratch_slots(...)``, n, d) for implicit_euler on a spring graph that is not a chain.
+    Collisions: ``collide_substep`` (the handout's response, resting contact, no particle left
+    behind a wall). Returns (new time, number of wall contacts).
     """
     n, d = x.shape
     f = scratch[_F]
@@ -162,11 +477,20 @@ def advance_system(method, x, v, t, ctrl, h, num_substeps, params, walls, scratc
     acc_v = scratch[_ACC_V]
     a = scratch[_A]
     a2 = scratch[_A2]
+    v_start = scratch[_V_START]
     contacts = 0
+    band = 0
     if method == VERLET:
         # the first force evaluation of a call; later substeps reuse the last one
         accelerations(x, v, t, ctrl, params, f, a)
+    elif method == IMPLICIT_EULER:
+        # the structure of the matrix is decided once per call, not per substep
+        band = _spring_band(params[4])
+        if band > 1 and scratch.shape[0] < _IMP_BAND + d * (band + 1):
+            raise ValueError("scratch too small for implicit_euler on a non-chain spring graph: "
+                             "allocate it with new_scratch(..., slots=scratch_slots(...))")
     for _ in range(num_substeps):
+        v_start[:, :] = v
         if method == EULER:
             # y <- y + h f(y)
             accelerations(x, v, t, ctrl, params, f, a)
@@ -223,20 +547,29 @@ def advance_system(method, x, v, t, ctrl, h, num_substeps, params, walls, scratc
                     x[i, k] = x0[i, k] + (h / 6.0) * (acc_x[i, k] + vt[i, k])
                     v[i, k] = v0[i, k] + (h / 6.0) * (acc_v[i, k] + a[i, k])
         elif method == VERLET:
-            # velocity Verlet: x <- x + h v + h^2/2 a; v_half = v + h/2 a;
-            # a' = a(x, v_half, t + h) (velocity-dependent forces see the half-step velocity);
+            # velocity Verlet: x <- x + h v + h^2/2 a;  v_half = v + h/2 a;
+            # a' = a(x, v_pred, t + h) with v_pred = v_half + h/2 a = v + h a;
             # v <- v_half + h/2 a'; a' is reused as the next substep's a.
+            # Position-only forces never read v_pred: the method is then exactly velocity
+            # Verlet (symplectic, order 2). Velocity-dependent forces (spring damping, drag) see
+            # the Euler-predicted end velocity v_pred, off the true v(t + h) by O(h^2), so the
+            # order stays 2 (at v_half, off by O(h), it would fall to 1); this is the
+            # lambda = 1 member of Groot & Warren's (1997) modified velocity Verlet. Cost: on
+            # pure damping (a = -c v) the real-axis stability limit is h c <= 1 (2 at v_half).
             for i in range(n):
                 for k in range(d):
                     x[i, k] += h * v[i, k] + 0.5 * h * h * a[i, k]
                     v[i, k] += 0.5 * h * a[i, k]
-            accelerations(x, v, t + h, ctrl, params, f, a2)
+                    vt[i, k] = v[i, k] + 0.5 * h * a[i, k]
+            accelerations(x, vt, t + h, ctrl, params, f, a2)
             for i in range(n):
                 for k in range(d):
                     v[i, k] += 0.5 * h * a2[i, k]
                     a[i, k] = a2[i, k]
+        elif method == IMPLICIT_EULER:
+            implicit_euler_substep(x, v, t, ctrl, h, params, scratch, band)
         t += h
-        contacts += collide(x, v, walls)
+        contacts += collide_substep(x, v, v_start, walls)
     return t, contacts
 
 
@@ -325,6 +658,13 @@ def batch_energy(x, v, params, out):
         out[e, 2] = spring
 
 
-def new_scratch(num_envs: int, num_particles: int, dim: int) -> np.ndarray:
-    """Workspace for ``advance_batch``: (num_envs, NUM_SCRATCH_SLOTS, n, d) float64, once."""
-    return np.zeros((num_envs, NUM_SCRATCH_SLOTS, num_particles, dim))
+def new_scratch(num_envs: int, num_particles: int, dim: int,
+                slots: int = NUM_SCRATCH_SLOTS) -> np.ndarray:
+    """Workspace for ``advance_batch``: (num_envs, slots, n, d) float64, allocated once.
+
+    ``slots`` >= NUM_SCRATCH_SLOTS; ``scratch_slots(method, spring_ij, dim)`` gives what a model
+    and integrator need (more only for implicit_euler on a spring graph that is not a chain).
+    """
+    if slots < NUM_SCRATCH_SLOTS:
+        raise ValueError(f"slots must be >= {NUM_SCRATCH_SLOTS}, got {slots}")
+    return np.zeros((num_envs, slots, num_particles, dim))

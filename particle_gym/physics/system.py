@@ -66,7 +66,8 @@ class ParticleSystem:
         self.v[:] = model.initial_velocity
         self._params = model.kernel_arrays
         self._walls = model.wall_arrays
-        self._scratch = kernels.new_scratch(self.num_envs, n, d)
+        self._scratch = kernels.new_scratch(
+            self.num_envs, n, d, kernels.scratch_slots(self._method, model.spring_ij, d))
         self.contacts = np.zeros(self.num_envs, dtype=np.int64)
         self.healthy = np.ones(self.num_envs, dtype=np.bool_)
         self._force = np.zeros(shape)
