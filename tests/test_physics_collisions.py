@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from particle_gym.physics import ModelBuilder, ParticleSystem
+from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
 
-INTEGRATOR_NAMES = ["euler", "semi_implicit_euler", "midpoint", "rk4", "verlet"]
+INTEGRATOR_NAMES = list(INTEGRATORS)
 TOL = dict(rtol=1e-12, atol=1e-12)
 
 
@@ -150,12 +150,9 @@ def test_no_particle_behind_a_tilted_box_wall(rng):
     assert worst_depth_random_impacts(rotated_box_model(0.4), rng) >= -1e-12
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "kernels.collide fixes penetration one wall at a time, in order; where walls meet at less "
-    "than 90 degrees, moving a particle onto a later wall can leave it behind an earlier one "
-    "(measured depth -0.14 m in a triangle). Repeating the position pass until nothing "
-    "penetrates fixes it (see the helper's report)"))
 def test_no_particle_behind_a_wall_where_walls_meet_at_60_degrees(rng):
+    # moving a particle onto one wall can put it behind another here (0.14 m deep with a single
+    # pass over the walls, measured before collide_substep repeated the passes)
     assert worst_depth_random_impacts(triangle_model(), rng) >= -1e-12
 
 

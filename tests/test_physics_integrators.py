@@ -105,13 +105,19 @@ SUBSTEPS = {
     "midpoint": [200, 400, 800, 1600],
     "rk4": [200, 400, 800, 1600],
     "verlet": [200, 400, 800, 1600],
+    "implicit_euler": [1600, 3200, 6400, 12800],
 }
 SUBSTEPS_PROJECTILE_RK4 = [25, 50, 100, 200]
-EXPECTED = {"euler": 1, "semi_implicit_euler": 1, "midpoint": 2, "rk4": 4, "verlet": 2}
-CORE = ["euler", "semi_implicit_euler", "midpoint", "rk4"]
+EXPECTED = {"euler": 1, "semi_implicit_euler": 1, "midpoint": 2, "rk4": 4, "verlet": 2,
+            "implicit_euler": 1}
 
 
-@pytest.mark.parametrize("integrator", CORE)
+def test_every_integrator_has_a_measured_order():
+    # a new integrator needs its expected order (and substeps) here, so that it gets measured
+    assert set(INTEGRATORS) == set(EXPECTED)
+
+
+@pytest.mark.parametrize("integrator", list(EXPECTED))
 @pytest.mark.parametrize("problem", ["damped_oscillator", "projectile_with_drag"])
 def test_convergence_order(problem, integrator):
     model, exact = {
@@ -131,30 +137,13 @@ def test_convergence_order(problem, integrator):
 
 
 def test_verlet_is_second_order_without_velocity_dependent_forces():
-    # undamped spring: kd = 0, so the only force depends on positions alone
+    # undamped spring: kd = 0, so the only force depends on positions alone (Verlet proper)
     substeps = SUBSTEPS["verlet"]
     errors = final_errors(oscillator_model(0.0), lambda t: oscillator_exact(t, 0.0), "verlet",
                           substeps)
     order = measured_order(substeps, errors)
     print(f"undamped oscillator verlet: errors {errors}, order {order:.3f}")
     assert errors.min() > 1e-11
-    assert abs(order - 2.0) <= 0.2, (order, errors)
-
-
-@pytest.mark.xfail(strict=True, reason=(
-    "kernels.advance_system evaluates velocity-dependent forces (spring damping, drag) at the "
-    "half-step velocity v + h/2 a, an O(h) error in a(t+h): measured order 1.0, not 2; "
-    "predicting v + h a there restores order 2 (see the helper's report)"))
-@pytest.mark.parametrize("problem", ["damped_oscillator", "projectile_with_drag"])
-def test_verlet_order_with_velocity_dependent_forces(problem):
-    model, exact = {
-        "damped_oscillator": (oscillator_model(), oscillator_exact),
-        "projectile_with_drag": (projectile_model(), projectile_exact),
-    }[problem]
-    substeps = SUBSTEPS["verlet"]
-    errors = final_errors(model, exact, "verlet", substeps)
-    order = measured_order(substeps, errors)
-    print(f"{problem} verlet: errors {errors}, order {order:.3f}")
     assert abs(order - 2.0) <= 0.2, (order, errors)
 
 
