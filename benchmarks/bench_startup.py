@@ -1,0 +1,111 @@
+"""Start-up time: import + first gym.make + reset + step, with a cold and a warm numba cache.
+
+Run: ``python benchmarks/bench_startup.py`` (about 1-2 minutes; ``--quick``: one repetition).
+
+Each measurement is a fresh Python subprocess that times, with ``time.perf_counter``:
+``import gymnasium, particle_gym`` -> ``gym.make(env_id)`` (or ``gym.make_vec(env_id, num_envs)``)
+-> ``reset(seed=0)`` -> one ``step``. The subprocess's ``NUMBA_CACHE_DIR`` points at a temporary
+directory: **cold** = a new, empty directory (every kernel is compiled, then written to it),
+**warm** = a second run with the same directory (every kernel is loaded from it). Each repetition
+uses its own fresh directory, cold run first, then the warm run. Python's own bytecode caches and
+the OS file cache are warm in both (the package was imported before), so "cold" is cold for numba
+only. ``total`` is the subprocess's wall time seen by the parent, interpreter start included.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+from _common import load_average, machine_header, print_table
+
+CHILD = r"""
+import json, sys, time
+t0 = time.perf_counter()
+import gymnasium as gym
+t_gym = time.perf_counter()
+import particle_gym  # noqa: F401
+t1 = time.perf_counter()
+env_id, num_envs = sys.argv[1], int(sys.argv[2])
+env = gym.make(env_id) if num_envs == 0 else gym.make_vec(env_id, num_envs=num_envs)
+t2 = time.perf_counter()
+env.reset(seed=0)
+t3 = time.perf_counter()
+env.action_space.seed(0)
+env.step(env.action_space.sample())
+t4 = time.perf_counter()
+print(json.dumps({"import gymnasium": t_gym - t0, "import particle_gym": t1 - t_gym,
+                  "make": t2 - t1, "reset": t3 - t2, "step": t4 - t3, "in-process": t4 - t0}))
+"""
+
+PHASES = ["import gymnasium", "import particle_gym", "make", "reset", "step", "in-process", "total"]
+
+
+def run_child(cache_dir: str, env_id: str, num_envs: int) -> dict:
+    env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
+    env.pop("NUMBA_DISABLE_JIT", None)
+    start = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", CHILD, env_id, str(num_envs)], env=env,
+                         capture_output=True, text=True, check=True)
+    total = time.perf_counter() - start
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    result["total"] = total
+    return result
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="one repetition, single env only")
+    ap.add_argument("--env-id", default="particle_gym/ChainReach-v0")
+    ap.add_argument("--repeats", type=int, default=3, help="cold/warm pairs per scenario")
+    ap.add_argument("--vector", type=int, default=256,
+                    help="num_envs of the gym.make_vec scenario (0: skip it)")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.repeats, args.vector = 1, 0
+
+    print("# bench_startup: import + first make + reset + step")
+    print(machine_header(("numpy", "numba", "gymnasium")))
+    print(f"command: python benchmarks/bench_startup.py "
+          f"{' '.join(sys.argv[1:] if argv is None else argv)}")
+    print(f"protocol: {args.repeats} repetitions; each a fresh NUMBA_CACHE_DIR, cold run then warm "
+          "run; median (min-max) in seconds")
+    print()
+    scenarios = [("gym.make", 0)]
+    if args.vector:
+        scenarios.append((f"gym.make_vec({args.vector})", args.vector))
+    rows = []
+    for label, num_envs in scenarios:
+        runs = {"cold": [], "warm": []}
+        for _ in range(args.repeats):
+            with tempfile.TemporaryDirectory(prefix="numba-cache-") as cache:
+                runs["cold"].append(run_child(cache, args.env_id, num_envs))
+                runs["warm"].append(run_child(cache, args.env_id, num_envs))
+            print(f"  {label}: cold {runs['cold'][-1]['total']:.2f} s, warm "
+                  f"{runs['warm'][-1]['total']:.2f} s (load {load_average()})",
+                  file=sys.stderr, flush=True)
+        for cache_state in ("cold", "warm"):
+            cells = []
+            for phase in PHASES:
+                values = [r[phase] for r in runs[cache_state]]
+                med = statistics.median(values)
+                cells.append(f"{med:.3f}" if len(values) == 1 else
+                             f"{med:.3f} ({min(values):.3f}-{max(values):.3f})")
+            rows.append([label, cache_state, *cells])
+    print_table(["scenario", "numba cache", *PHASES], rows)
+    print()
+    warm = [r for r in rows if r[0] == "gym.make" and r[1] == "warm"][0]
+    print(f"warm gym.make path, in-process (import + make + reset + step): "
+          f"{warm[-2].split()[0]} s; whole process: {warm[-1].split()[0]} s (target: about 1 s)")
+    print(f"load average at end: {load_average()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

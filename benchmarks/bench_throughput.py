@@ -1,0 +1,202 @@
+"""Env steps per second: our single and vector envs vs MuJoCo Swimmer-v5 and CartPole-v1.
+
+Run: ``python benchmarks/bench_throughput.py`` (about 1-2 minutes; ``--quick``: ~20 s).
+
+Side by side in one run (issue 4's Speed section):
+
+* ours (``--env-id``, default ``particle_gym/ChainReach-v0``) through ``gym.make`` with its default
+  wrappers (TimeLimit, OrderEnforcing, PassiveEnvChecker), at the default settings and at the
+  heavy setting ``n_particles=10, integrator="rk4", substeps=10``;
+* ours through ``gym.make_vec`` (the native vector env) at num_envs 1, 16, 256, 1024, same two
+  settings;
+* Gymnasium's MuJoCo ``Swimmer-v5`` through ``gym.make`` and through
+  ``gym.vector.SyncVectorEnv`` of ``--swimmer-vec`` (16) copies, and ``CartPole-v1`` through
+  ``gym.make`` and its native ``CartPoleVectorEnv`` (``gym.make_vec``), when installed.
+
+Protocol: random actions are drawn before the timed loop (a cyclic buffer, uniform in the action
+box, or 0/1 for CartPole); each env is reset once, stepped once as a warm-up (which also compiles
+or loads the kernels), then timed in ``--repeats`` runs of about ``--target-s`` seconds each.
+Episode ends are part of the loop, as in a rollout: a single env is reset by the loop when it
+terminates or truncates, a vector env resets its sub-envs itself (autoreset). Env steps/s of a
+vector env = num_envs x vector steps/s. The figure shown is the best run; the median is beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+from _common import fmt_rate, load_average, machine_header, measure, print_table
+
+import particle_gym  # noqa: F401  (registers the ids)
+
+HEAVY = dict(n_particles=10, integrator="rk4", substeps=10)
+ACTION_BUFFER_BYTES = 32 * 2**20  # cap of the pre-drawn action buffer
+
+
+def action_buffer(space: gym.Space, batch: int | None, rng: np.random.Generator) -> np.ndarray:
+    """Pre-drawn actions: (k, [batch,] action shape), k <= 1000, within ACTION_BUFFER_BYTES."""
+    shape = () if batch is None else (batch,)
+    if isinstance(space, gym.spaces.Discrete):
+        per = int(np.prod(shape or (1,))) * 8
+        k = int(max(8, min(1000, ACTION_BUFFER_BYTES // per)))
+        return rng.integers(space.start, space.start + space.n, size=(k, *shape))
+    per = int(np.prod(shape or (1,))) * int(np.prod(space.shape)) * 4
+    k = int(max(8, min(1000, ACTION_BUFFER_BYTES // per)))
+    return rng.uniform(space.low, space.high, size=(k, *shape, *space.shape)).astype(space.dtype)
+
+
+def single_runner(env: gym.Env, actions: np.ndarray):
+    """run(k): k env steps, resetting on episode end; returns seconds."""
+    n_buf = len(actions)
+    counter = [0]
+
+    def run(k: int) -> float:
+        i = counter[0]
+        step, reset = env.step, env.reset
+        start = time.perf_counter()
+        for _ in range(k):
+            _, _, terminated, truncated, _ = step(actions[i % n_buf])
+            if terminated or truncated:
+                reset()
+            i += 1
+        elapsed = time.perf_counter() - start
+        counter[0] = i
+        return elapsed
+
+    return run
+
+
+def vector_runner(envs: gym.vector.VectorEnv, actions: np.ndarray):
+    """run(k): k vector steps (each num_envs env steps; autoreset inside); returns seconds."""
+    n_buf = len(actions)
+    counter = [0]
+
+    def run(k: int) -> float:
+        i = counter[0]
+        step = envs.step
+        start = time.perf_counter()
+        for _ in range(k):
+            step(actions[i % n_buf])
+            i += 1
+        elapsed = time.perf_counter() - start
+        counter[0] = i
+        return elapsed
+
+    return run
+
+
+def bench_single(make, args, rng):
+    env = make()
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    actions = action_buffer(env.action_space, None, rng)
+    r = measure(single_runner(env, actions), args.target_s, args.repeats)
+    env.close()
+    return r.best, r.median
+
+
+def bench_vector(make, num_envs, args, rng):
+    envs = make()
+    envs.reset(seed=0)
+    actions = action_buffer(envs.single_action_space, num_envs, rng)
+    r = measure(vector_runner(envs, actions), args.target_s, args.repeats)
+    envs.close()
+    return r.best * num_envs, r.median * num_envs
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true",
+                    help="0.1 s x 3 repeats, num_envs 1 and 1024 only: a smoke test, noisy")
+    ap.add_argument("--env-id", default="particle_gym/ChainReach-v0")
+    ap.add_argument("--target-s", type=float, default=0.5, help="seconds per timed run")
+    ap.add_argument("--repeats", type=int, default=5, help="timed runs per figure; best is shown")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1, 16, 256, 1024],
+                    help="num_envs of our vector env")
+    ap.add_argument("--swimmer-vec", type=int, default=16,
+                    help="copies of Swimmer-v5 in SyncVectorEnv")
+    ap.add_argument("--cartpole-vec", type=int, nargs="+", default=[16, 1024],
+                    help="num_envs of CartPole's native vector env")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.target_s, args.repeats, args.sizes = 0.1, 3, [1, 1024]
+        args.cartpole_vec = [1024]
+
+    import numba
+
+    print("# bench_throughput: env steps per second")
+    print(machine_header(("numpy", "numba", "gymnasium", "mujoco")))
+    print(f"numba threads: {numba.get_num_threads()}")
+    print(f"command: python benchmarks/bench_throughput.py "
+          f"{' '.join(sys.argv[1:] if argv is None else argv)}")
+    print(f"protocol: best of {args.repeats} runs of ~{args.target_s} s (median beside it)")
+    print()
+    rng = np.random.default_rng(0)
+    rows = []  # [label, setting, api, num_envs, best, median]
+
+    def add(label, setting, api, num_envs, result):
+        best, median = result
+        rows.append([label, setting, api, num_envs, best, median])
+        print(f"  {label} {setting} {api} {num_envs}: {fmt_rate(best)} env-steps/s "
+              f"(load {load_average()})", file=sys.stderr, flush=True)
+
+    have_mujoco = importlib.util.find_spec("mujoco") is not None
+    if have_mujoco:
+        add("Swimmer-v5", "-", "gym.make", 1,
+            bench_single(lambda: gym.make("Swimmer-v5"), args, rng))
+    env_id = args.env_id
+    short = env_id.split("/")[-1]
+    for setting, kwargs in (("default", {}), ("heavy", HEAVY)):
+        add(short, setting, "gym.make", 1,
+            bench_single(lambda kw=kwargs: gym.make(env_id, **kw), args, rng))
+    for setting, kwargs in (("default", {}), ("heavy", HEAVY)):
+        for n in args.sizes:
+            add(short, setting, "gym.make_vec (native)", n,
+                bench_vector(lambda kw=kwargs, n=n: gym.make_vec(env_id, num_envs=n, **kw), n,
+                             args, rng))
+    if have_mujoco:
+        m = args.swimmer_vec
+        add("Swimmer-v5", "-", "SyncVectorEnv", m, bench_vector(
+            lambda: gym.vector.SyncVectorEnv([lambda: gym.make("Swimmer-v5")] * m), m, args, rng))
+    add("CartPole-v1", "-", "gym.make", 1, bench_single(lambda: gym.make("CartPole-v1"), args, rng))
+    for n in args.cartpole_vec:
+        add("CartPole-v1", "-", "gym.make_vec (native)", n, bench_vector(
+            lambda n=n: gym.make_vec("CartPole-v1", num_envs=n,
+                                     vectorization_mode="vector_entry_point"), n, args, rng))
+
+    swimmer = next((r[4] for r in rows if r[0] == "Swimmer-v5" and r[3] == 1), None)
+    header = ["env", "setting", "API", "num_envs", "env-steps/s (best)", "(median)"]
+    if swimmer:
+        header.append("vs Swimmer-v5 single")
+    table = []
+    for label, setting, api, n, best, median in rows:
+        row = [label, setting, api, str(n), fmt_rate(best), f"({fmt_rate(median)})"]
+        if swimmer:
+            row.append(f"{best / swimmer:.2f}x")
+        table.append(row)
+    print_table(header, table)
+    print()
+    print(f"default = the registered defaults; heavy = {HEAVY}")
+    print(f"load average at end: {load_average()}")
+    if swimmer:
+        ours1 = next(r[4] for r in rows if r[0] == short and r[1] == "default" and r[3] == 1
+                     and r[2] == "gym.make")
+        print(f"Target: single env (default) >= 5x Swimmer-v5 single: {ours1 / swimmer:.2f}x -> "
+              f"{'MET' if ours1 >= 5 * swimmer else 'NOT MET'}")
+        big = [r for r in rows if r[0] == short and r[1] == "heavy" and r[3] == 1024]
+        if big:
+            ratio = big[0][4] / swimmer
+            print(f"Target: vector env at 1024, heavy >= 20x Swimmer-v5 single: {ratio:.1f}x -> "
+                  f"{'MET' if ratio >= 20 else 'NOT MET'}")
+    else:
+        print("mujoco is not installed: no Swimmer-v5 rows, no target check")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
