@@ -534,6 +534,16 @@ def test_reach_bad_target_raises_and_changes_nothing(bad):
     assert_same_step(env.reset(), twin.reset())
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "envs/chain.py ChainEnv.reset calls super().reset(seed=seed), reseeding np_random, before "
+    "batch.reset_env validates the options: a refused reset still replaces the random stream"))
+def test_reach_refused_seeded_reset_keeps_the_random_stream():
+    env, twin = _twins(REACH)
+    with pytest.raises(ValueError, match="target"):
+        env.reset(seed=5, options={"target": [9.0, 9.0]})
+    assert_same_step(env.reset(), twin.reset())
+
+
 # --- info --------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("env_id", ENV_IDS)

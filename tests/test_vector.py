@@ -391,3 +391,15 @@ def test_reach_reset_target_option_applies_to_every_env():
         assert same_bits(obs[i], single.reset(seed=i, options={"target": [0.3, 1.2]})[0])
     with pytest.raises(ValueError, match="target"):
         vec.reset(options={"target": [0.3, -1.0]})
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "envs/vector.py ChainVectorEnv.reset reseeds (super().reset and every env's generator) before "
+    "batch._check_options refuses the options: a refused reset still replaces the streams"))
+def test_refused_seeded_reset_keeps_the_random_streams():
+    vec, twin = (gym.make_vec(REACH, num_envs=2) for _ in range(2))
+    vec.reset(seed=1)
+    twin.reset(seed=1)
+    with pytest.raises(ValueError, match="target"):
+        vec.reset(seed=5, options={"target": [9.0, 9.0]})
+    assert same_bits(vec.reset()[0], twin.reset()[0])
