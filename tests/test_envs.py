@@ -172,9 +172,6 @@ def test_plain_use_emits_no_warning(env_id):
     assert [str(w.message) for w in caught] == []
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "ChainParams.box_size defaults to the 2-d (2.0, 2.0), so gym.make(id, dim=3) raises "
-    "'box_size must be 3 positive finite lengths'; the default should follow dim"))
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_dim3_defaults(env_id):
     env = gym.make(env_id, dim=3)
@@ -251,11 +248,7 @@ def _bad_actions(n):
     }
 
 
-ROW_BATCH_XFAIL = pytest.mark.xfail(strict=True, reason=(
-    "envs/batch.py ChainBatch.check_action takes a (1, action_dim) action for a single env "
-    "(it equals the batch shape (num_envs, action_dim)); the action space is (action_dim,)"))
-BAD_ACTION_NAMES = [pytest.param(name, marks=ROW_BATCH_XFAIL) if name == "row_batch" else name
-                    for name in _bad_actions(8)]
+BAD_ACTION_NAMES = list(_bad_actions(8))
 
 
 def _twins(env_id, seed=5, steps=3, **kwargs):
@@ -308,10 +301,6 @@ def test_out_of_range_actions_are_clipped(env_id):
     assert not np.array_equal(*moved)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "envs/step_kernel.py is_all_finite tests a.sum() first: a finite action whose sum overflows "
-    "(or inf + -inf) raises numpy's RuntimeWarning 'overflow/invalid value encountered in "
-    "reduce' before the action is clipped (or refused)"))
 @pytest.mark.parametrize("env_id", ENV_IDS)
 def test_huge_actions_are_handled_without_runtime_warning(env_id):
     envs = _twins(env_id)
@@ -516,13 +505,9 @@ BAD_TARGETS = {
 }
 
 
-NOT_NUMBERS_XFAIL = pytest.mark.xfail(strict=True, reason=(
-    "envs/batch.py ReachBatch._check_options: np.asarray(target, dtype=float64) raises numpy's "
-    "\"could not convert string to float: 'a'\", which does not name options['target']"))
 
 
-@pytest.mark.parametrize("bad", [pytest.param(name, marks=NOT_NUMBERS_XFAIL)
-                                 if name == "not_numbers" else name for name in BAD_TARGETS])
+@pytest.mark.parametrize("bad", list(BAD_TARGETS))
 def test_reach_bad_target_raises_and_changes_nothing(bad):
     env, twin = _twins(REACH)
     before = get_state(env)
@@ -534,9 +519,6 @@ def test_reach_bad_target_raises_and_changes_nothing(bad):
     assert_same_step(env.reset(), twin.reset())
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "envs/chain.py ChainEnv.reset calls super().reset(seed=seed), reseeding np_random, before "
-    "batch.reset_env validates the options: a refused reset still replaces the random stream"))
 def test_reach_refused_seeded_reset_keeps_the_random_stream():
     env, twin = _twins(REACH)
     with pytest.raises(ValueError, match="target"):

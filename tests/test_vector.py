@@ -393,9 +393,6 @@ def test_reach_reset_target_option_applies_to_every_env():
         vec.reset(options={"target": [0.3, -1.0]})
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "envs/vector.py ChainVectorEnv.reset reseeds (super().reset and every env's generator) before "
-    "batch._check_options refuses the options: a refused reset still replaces the streams"))
 def test_refused_seeded_reset_keeps_the_random_streams():
     vec, twin = (gym.make_vec(REACH, num_envs=2) for _ in range(2))
     vec.reset(seed=1)

@@ -18,7 +18,6 @@ import numpy as np
 from gymnasium import spaces
 
 from particle_gym.envs import step_kernel
-from particle_gym.envs.step_kernel import is_all_finite
 from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem, kernels
 from particle_gym.physics.system import PARALLEL_MIN_ENVS
 from particle_gym.physics.validation import (
@@ -53,7 +52,7 @@ class ChainParams:
     gravity: float = 9.81
     drag: float = 0.05
     restitution: float = 0.8
-    box_size: tuple = (2.0, 2.0)
+    box_size: float | tuple = 2.0
     ctrl_dt: float = 0.05
     substeps: int = 5
     integrator: str = "rk4"
@@ -173,8 +172,8 @@ class ChainBatch:
         self._energy = np.zeros((num_envs, 3))
         self.energy_budget = np.zeros(num_envs)
         self.energy_slack = self._energy_slack()
-        parallel = num_envs >= PARALLEL_MIN_ENVS
-        self._step_kernel = step_kernel.step_batch_parallel if parallel else step_kernel.step_batch
+        self._parallel = num_envs >= PARALLEL_MIN_ENVS
+        self._step_kernel = self._pick_step_kernel()
 
     # --- limits ----------
 
@@ -190,6 +189,19 @@ class ChainBatch:
         a_max = (p.gravity + p.max_force / p.particle_mass
                  + 2 * p.spring_stiffness * diag / p.particle_mass)
         return 10.0 * math.sqrt(2.0 * a_max * diag) + 1.0
+
+    def _pick_step_kernel(self):
+        return step_kernel.step_batch_parallel if self._parallel else step_kernel.step_batch
+
+    def __getstate__(self):
+        # numba dispatchers pickle as code and would recompile without the cache: drop and re-pick
+        state = self.__dict__.copy()
+        del state["_step_kernel"]
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._step_kernel = self._pick_step_kernel()
 
     def _energy_slack(self) -> float:
         """J: allowance over the energy budget for integration error. The work of lifting the
@@ -256,19 +268,19 @@ class ChainBatch:
         kernels.batch_energy(sys.x[i:i + 1], sys.v[i:i + 1], sys._params, self._energy[i:i + 1])
         self.energy_budget[i] = self._energy[i].sum()
 
-    def check_action(self, action) -> np.ndarray:
+    def check_action(self, action, single: bool = False) -> np.ndarray:
         """``action`` as a (num_envs, action_dim) float64 array (clipping happens in the step).
 
+        ``single``: the action of a single env, shape (action_dim,), for a batch of one.
         Raises ``ValueError`` on a wrong shape or a non-finite entry; nothing is changed then.
         """
         a = np.asarray(action, dtype=np.float64)
-        if a.shape != self._action_shape:
-            if self.num_envs == 1 and a.shape == (self.action_dim,):
-                a = a.reshape(self._action_shape)
-            else:
-                want = (self.action_dim,) if self.num_envs == 1 else self._action_shape
-                raise ValueError(f"action must have shape {want}, got shape {a.shape}")
-        if not is_all_finite(a):
+        want = (self.action_dim,) if single else self._action_shape
+        if a.shape != want:
+            raise ValueError(f"action must have shape {want}, got shape {a.shape}")
+        if single:
+            a = a.reshape(self._action_shape)
+        if not np.isfinite(a).all():
             raise ValueError(f"action must be finite, got {action!r}")
         return a
 
@@ -356,7 +368,10 @@ class ReachBatch(ChainBatch):
 
     def _check_options(self, options):
         if options and "target" in options:
-            target = np.asarray(options["target"], dtype=np.float64)
+            try:
+                target = np.asarray(options["target"], dtype=np.float64)
+            except (TypeError, ValueError):
+                target = np.full(self.params.dim + 1, np.nan)  # rejected below
             if target.shape != (self.params.dim,) or not np.isfinite(target).all():
                 raise ValueError(f"options['target'] must be {self.params.dim} finite numbers (m), "
                                  f"got {options['target']!r}")

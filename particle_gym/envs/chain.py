@@ -46,6 +46,7 @@ class ChainEnv(gym.Env):
         return self.batch.params
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        self.batch._check_options(options)  # before reseeding: a refused reset changes nothing
         super().reset(seed=seed)
         self.batch.reset_env(0, self.np_random, options)
         if self.render_mode == "human":
@@ -53,7 +54,7 @@ class ChainEnv(gym.Env):
         return self.batch.observe()[0], first(self.batch.reset_info())
 
     def step(self, action):
-        obs, reward, terminated, info = self.batch.step(self.batch.check_action(action))
+        obs, reward, terminated, info = self.batch.step(self.batch.check_action(action, single=True))
         if self.render_mode == "human":
             self.render()
         return obs[0], float(reward[0]), bool(terminated[0]), False, first(info)
@@ -164,7 +165,7 @@ class ChainReachEnv(ChainEnv):
     | gravity           | float       | 9.81         | m/s^2  | gravitational acceleration along -y, >= 0            |
     | drag              | float       | 0.05         | N s/m  | viscous drag coefficient k_drag, f = -k_drag v       |
     | restitution       | float       | 0.8          | -      | coefficient of restitution k_r of the walls, [0, 1]  |
-    | box_size          | tuple       | (2.0, 2.0)   | m      | box extent per axis (w, h) or (w, h, D); a float: a cube |
+    | box_size          | float/tuple | 2.0          | m      | box extent per axis (w, h) or (w, h, D); a float: a square/cube |
     | ctrl_dt           | float       | 0.05         | s      | simulated time per step (action)                     |
     | substeps          | int         | 5            | -      | integrator substeps per step                         |
     | integrator        | str         | "rk4"        | -      | "euler", "semi_implicit_euler", "midpoint", "rk4", "verlet" |
@@ -256,7 +257,7 @@ class ChainBounceEnv(ChainEnv):
     | gravity           | float       | 9.81         | m/s^2  | gravitational acceleration along -y, >= 0            |
     | drag              | float       | 0.05         | N s/m  | viscous drag coefficient k_drag                      |
     | restitution       | float       | 0.85         | -      | coefficient of restitution k_r of the walls, [0, 1]  |
-    | box_size          | tuple       | (2.0, 2.0)   | m      | box extent per axis                                  |
+    | box_size          | float/tuple | 2.0          | m      | box extent per axis, or one float for all axes       |
     | ctrl_dt           | float       | 0.05         | s      | simulated time per step                              |
     | substeps          | int         | 5            | -      | integrator substeps per step                         |
     | integrator        | str         | "rk4"        | -      | as for ChainReach                                    |

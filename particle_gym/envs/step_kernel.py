@@ -7,9 +7,6 @@ overhead, not the physics, dominates a small chain's step).
 
 from __future__ import annotations
 
-import math
-
-import numpy as np
 from numba import njit, prange
 
 from particle_gym.physics import kernels
@@ -52,6 +49,7 @@ def _step_env(e, method, x, v, t, control, action, actuated, max_force, h, num_s
         # never hand a non-finite or runaway state to the user: restore the step's start
         x[e] = x_before[e]
         v[e] = v_before[e]
+        contacts[e] = 0  # the rolled-back step had no impacts
         kernels.batch_energy(x[e:e + 1], v[e:e + 1], params, energy[e:e + 1])
     diverged[e] = not healthy
 
@@ -84,9 +82,3 @@ def step_batch_parallel(method, x, v, t, control, action, actuated, max_force, h
         _step_env(e, method, x, v, t, control, action, actuated, max_force, h, num_substeps,
                   params, walls, scratch, speed_limit, energy_slack, x_before, v_before,
                   clipped, contacts, diverged, energy, energy_budget)
-
-
-def is_all_finite(a: np.ndarray) -> bool:
-    """Finiteness of a float array: one sum; the elementwise test only if the sum is not finite
-    (a sum of finite entries can overflow)."""
-    return math.isfinite(a.sum()) or bool(np.isfinite(a).all())

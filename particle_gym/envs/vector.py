@@ -117,13 +117,13 @@ class ChainVectorEnv(VectorEnv):
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed must be an int or a list of {self.num_envs} seeds, "
                                  f"got {len(seeds)} seeds")
+        self.batch._check_options(options)  # before reseeding: a refused reset changes nothing
         super().reset(seed=seeds[0])
         if not self._rngs:
             self._rngs = [None] * self.num_envs
         for i, s in enumerate(seeds):
             if s is not None or self._rngs[i] is None:
                 self._rngs[i], _ = seeding.np_random(s)
-        self.batch._check_options(options)
         for i in range(self.num_envs):
             self.batch.reset_env(i, self._rngs[i], options)
         self._elapsed[:] = 0

@@ -87,6 +87,11 @@ class Model:
             if isinstance(value, np.ndarray):
                 value.setflags(write=False)
 
+    def __setstate__(self, state):
+        # an unpickled model must stay read-only (and keep the kernels' compiled signature)
+        self.__dict__.update(state)
+        self.__post_init__()
+
     @property
     def num_particles(self) -> int:
         return self.particle_mass.shape[0]

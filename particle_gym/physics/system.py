@@ -53,7 +53,7 @@ class ParticleSystem:
         if parallel == "auto":
             parallel = self.num_envs >= PARALLEL_MIN_ENVS
         check_choice("parallel", parallel, (True, False))
-        self._advance = kernels.advance_batch_parallel if parallel else kernels.advance_batch
+        self.parallel = parallel
         self.speed_limit = float("inf") if speed_limit == math.inf else check_positive(
             "speed_limit", speed_limit)
         n, d = model.num_particles, model.dim
@@ -129,7 +129,8 @@ class ParticleSystem:
         its state is finite with all speeds <= ``speed_limit``. ``h`` and ``num_substeps`` are
         trusted here (the hot path); callers validate them once.
         """
-        self._advance(self._method, self.x, self.v, self.t, self.control, h, num_substeps,
+        advance = kernels.advance_batch_parallel if self.parallel else kernels.advance_batch
+        advance(self._method, self.x, self.v, self.t, self.control, h, num_substeps,
                       self._params, self._walls, self._scratch, self.speed_limit, self.contacts,
                       self.healthy)
 
