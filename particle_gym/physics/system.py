@@ -81,7 +81,7 @@ class ParticleSystem:
         return 2 * self.x.shape[1] * self.x.shape[2]
 
     def get_state(self) -> np.ndarray:
-        """Copy of the phase-space state, (num_envs, 2 n d): ``[x.ravel(), v.ravel()]`` per system."""
+        """Copy of the phase-space state, (num_envs, 2 n d): ``[x.ravel(), v.ravel()]`` each."""
         b = self.num_envs
         return np.concatenate([self.x.reshape(b, -1), self.v.reshape(b, -1)], axis=1)
 
@@ -131,8 +131,8 @@ class ParticleSystem:
         """
         advance = kernels.advance_batch_parallel if self.parallel else kernels.advance_batch
         advance(self._method, self.x, self.v, self.t, self.control, h, num_substeps,
-                      self._params, self._walls, self._scratch, self.speed_limit, self.contacts,
-                      self.healthy)
+                self._params, self._walls, self._scratch, self.speed_limit, self.contacts,
+                self.healthy)
 
     def energy(self) -> np.ndarray:
         """(num_envs, 3) J: kinetic, gravitational (+ attractor) potential, spring potential."""
