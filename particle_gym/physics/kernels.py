@@ -154,51 +154,65 @@ def collide(x, v, walls):
 # half-spaces converge) until no particle is deeper than PENETRATION_TOLERANCE behind a wall.
 MAX_COLLISION_PASSES = 64
 PENETRATION_TOLERANCE = 1e-12  # m; a projection leaves a round-off depth of ~1e-16 |x|
-# Resting contact: an inbound speed at the start of a substep up to this fraction of the
-# substep's inbound velocity change counts as none (the round-off left by a k_r = 0 response).
-RESTING_FRACTION = 1e-6
 
 
 @njit(cache=True)
-def collide_substep(x, v, v_start, walls):
-    """Collisions at the end of a substep: ``collide`` plus a resting-contact rule, then repeated
-    position passes until no particle is behind a wall.
+def collide_substep(x, v, v_start, h, walls):
+    """Collisions at the end of a substep of ``h`` seconds: ``collide`` with the impact speed
+    taken at the wall, a resting-contact rule, and repeated position passes until no particle
+    is behind a wall.
 
-    ``v_start`` (n, d) is the velocity at the start of the substep. Detection and penetration
-    fix as in ``collide``. Response: a real impact keeps the handout's V' = V_T - k_r V_N.
-    Resting contact gets k_r = 0, V' = V_T: a particle heading into the wall now that was not
-    heading into it at the start of the substep, N.V_start >= RESTING_FRACTION N.(V - V_start)
-    (only this substep's forces drove it in: a chain lying on the floor, pressed by gravity).
-    Without the rule such a particle is thrown back at k_r g h after every substep and hops
-    (jitter, a contact every substep) instead of lying still; with it a bounce sequence ends
-    when the ball's flight between impacts becomes shorter than a substep.
+    ``v_start`` (n, d) is the velocity at the start of the substep. Detection and penetration fix
+    as in ``collide``; the response is the handout's V' = V_T - k_r V_N with V_N the normal
+    velocity *at the wall*:
+
+    * A particle found a depth D behind the wall crossed it during the substep; under the normal
+      acceleration a_N = N.(V - V_start)/h it was slower (or faster) there:
+      V_N,wall^2 = (N.V)^2 - 2 a_N D. Reflecting N.V itself and moving the particle back onto the
+      plane would hand it the energy m a_N D of the lift for free, enough to keep a low bounce
+      hopping for ever (measured: 4 mm hops at h = 10 ms, k_r = 0.8, rk4). Without forces
+      (a_N = 0) this is exactly V' = V_T - k_r V_N.
+    * Resting contact gets k_r = 0, V' = V_T: if V_N,wall^2 <= 0 (the forces alone pushed it in),
+      or if its inbound speed at the start of the substep was at most twice what the substep
+      added, -N.V <= 3 (-N.(V - V_start)) (a chain lying on the floor, pressed by gravity;
+      "twice" because explicit Euler's position lags a substep, so its resting particle reaches
+      the wall with two substeps' worth of speed). Without the rule such a particle is thrown
+      back at k_r g h after every substep (jitter, a contact every substep). A ball dropped from
+      H is a real impact while sqrt(2 g H) > 3 g h, i.e. H > 4.5 g h^2 (4 mm at h = 10 ms,
+      4e-5 m at 1 ms); lower bounces end in rest.
+
     Returns the number of contacts (resting ones included).
     """
     point, normal, restitution, eps = walls
     n, d = x.shape
     contacts = 0
+    moved = False
     for w in range(normal.shape[0]):
         for i in range(n):
             depth = 0.0
             vn = 0.0
-            vsn = 0.0
+            dvn = 0.0
             for k in range(d):
                 depth += (x[i, k] - point[w, k]) * normal[w, k]
                 vn += v[i, k] * normal[w, k]
-                vsn += v_start[i, k] * normal[w, k]
+                dvn += (v[i, k] - v_start[i, k]) * normal[w, k]
             if depth < eps:
                 if vn < 0.0:
-                    # V' = V - (1 + k_r)(N.V) N, with k_r = 0 for resting contact
-                    kr = 0.0 if vsn >= RESTING_FRACTION * (vn - vsn) else restitution[w]
-                    impulse = (1.0 + kr) * vn
+                    # normal speed at the wall: V_N,wall^2 = V_N^2 - 2 a_N D (D < 0 behind it)
+                    wall_speed2 = vn * vn - 2.0 * (dvn / h) * depth if depth < 0.0 else vn * vn
+                    if wall_speed2 <= 0.0 or vn >= 3.0 * dvn:
+                        vn_new = 0.0  # resting contact
+                    else:
+                        vn_new = restitution[w] * math.sqrt(wall_speed2)  # V' = V_T - k_r V_N
                     for k in range(d):
-                        v[i, k] -= impulse * normal[w, k]
+                        v[i, k] += (vn_new - vn) * normal[w, k]
                     contacts += 1
                 if depth < 0.0:
+                    moved = True
                     for k in range(d):
                         x[i, k] -= depth * normal[w, k]
-    if normal.shape[0] < 2:
-        return contacts
+    if not moved or normal.shape[0] < 2:
+        return contacts  # nothing was moved, so nothing can have been pushed behind a wall
     for _ in range(MAX_COLLISION_PASSES):
         penetrating = False
         for w in range(normal.shape[0]):
@@ -464,8 +478,8 @@ def advance_system(method, x, v, t, ctrl, h, num_substeps, params, walls, scratc
 
     ``x, v`` (n, d) are updated in place; ``scratch`` is (NUM_SCRATCH_SLOTS, n, d), or
     (``scratch_slots(...)``, n, d) for implicit_euler on a spring graph that is not a chain.
-    Collisions: ``collide_substep`` (the handout's response, resting contact, no particle left
-    behind a wall). Returns (new time, number of wall contacts).
+    Collisions: ``collide_substep`` (the handout's response with the impact speed at the wall,
+    resting contact, no particle left behind a wall). Returns (new time, number of wall contacts).
     """
     n, d = x.shape
     f = scratch[_F]
@@ -569,7 +583,7 @@ def advance_system(method, x, v, t, ctrl, h, num_substeps, params, walls, scratc
         elif method == IMPLICIT_EULER:
             implicit_euler_substep(x, v, t, ctrl, h, params, scratch, band)
         t += h
-        contacts += collide_substep(x, v, v_start, walls)
+        contacts += collide_substep(x, v, v_start, h, walls)
     return t, contacts
 
 
