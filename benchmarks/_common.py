@@ -22,10 +22,13 @@ from dataclasses import dataclass
 
 @dataclass
 class Rate:
-    """Iterations per second of one measurement: ``best`` (fastest run) and ``median``."""
+    """Iterations per second of one measurement: ``best`` (fastest run) and ``median`` by wall
+    clock, and ``cpu_best``: iterations per second of this process's CPU time (all its threads)
+    in the run with the least CPU time."""
 
     best: float
     median: float
+    cpu_best: float
     iterations: int
     repeats: int
 
@@ -49,12 +52,14 @@ def measure(run: Callable[[int], float], target_s: float = 0.3, repeats: int = 5
             break
         k *= 4 if elapsed < 0.01 * target_s else 2
     k = max(1, int(k * target_s / max(elapsed, 1e-9)))
-    rates = []
+    rates, cpu_rates = [], []
     for _ in range(repeats):
         if setup is not None:
             setup()
+        cpu0 = time.process_time()
         rates.append(k / run(k))
-    return Rate(max(rates), statistics.median(rates), k, repeats)
+        cpu_rates.append(k / max(time.process_time() - cpu0, 1e-9))
+    return Rate(max(rates), statistics.median(rates), max(cpu_rates), k, repeats)
 
 
 def timed(fn: Callable[[], object]) -> Callable[[int], float]:
@@ -99,6 +104,14 @@ def machine_header(packages: tuple[str, ...] = ("numpy", "numba", "gymnasium")) 
     dirty = [line[3:] for line in dirty if line.strip()]
     if dirty:
         commit += f" + uncommitted changes in {', '.join(dirty)}"
+    import particle_gym
+
+    package_dir = os.path.dirname(os.path.dirname(os.path.abspath(particle_gym.__file__)))
+    if os.path.realpath(package_dir) != os.path.realpath(root):
+        # e.g. a clean ``git archive`` export whose commit was written to EXPORTED_COMMIT
+        marker = os.path.join(package_dir, "EXPORTED_COMMIT")
+        exported = open(marker).read().strip() if os.path.exists(marker) else "unknown commit"
+        commit = f"{exported} (package imported from {package_dir}, not from {root})"
     return "\n".join([
         f"date: {datetime.datetime.now().isoformat(timespec='seconds')}",
         f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs, {platform.system()} "

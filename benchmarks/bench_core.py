@@ -40,7 +40,6 @@ from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
 from particle_gym.physics.kernels import (
     MAX_COLLISION_PASSES,
     PENETRATION_TOLERANCE,
-    RESTING_FRACTION,
     SPRING_MIN_LENGTH,
 )
 
@@ -127,27 +126,36 @@ class NumpySystem:
         # term and the sums are rounded in the same order as the compiled loop
         return (f + self.end_b @ f_spring) - self.end_a @ f_spring
 
-    def collide(self, x, v, v_start):
+    def collide(self, x, v, v_start, h):
         """Walls, as ``kernels.collide_substep``; returns (x, v, contacts).
 
-        First pass, wall by wall: contact if (X - P).N < eps and N.V < 0, V' = V - (1 + k_r)(N.V) N
-        with k_r = 0 for resting contact (N.V_start >= RESTING_FRACTION N.(V - V_start)); behind
-        the wall, (X - P).N < 0, X' = X - ((X - P).N) N. Then, with 2 walls or more, repeated
-        passes (response with k_r, projection) while a particle is deeper than
-        PENETRATION_TOLERANCE behind a wall, at most MAX_COLLISION_PASSES times.
+        First pass, wall by wall: contact if (X - P).N < eps and N.V < 0. The normal speed at the
+        wall, V_N,wall^2 = (N.V)^2 - 2 a_N D with a_N = N.(V - V_start)/h and depth D = (X - P).N
+        (only when D < 0), is reflected: N.V' = k_r V_N,wall; resting contact (V_N,wall^2 <= 0 or
+        N.V >= 3 N.(V - V_start)) gets N.V' = 0. Behind the wall, D < 0: X' = X - D N. Then, if
+        something was moved and there are 2 walls or more, repeated passes (V' = V - (1 + k_r)
+        (N.V) N, projection) while a particle is deeper than PENETRATION_TOLERANCE behind a wall,
+        at most MAX_COLLISION_PASSES times.
         """
         contacts = 0
+        moved = False
         walls = list(zip(self.wall_point, self.wall_normal, self.wall_restitution, strict=True))
         for p, nrm, kr in walls:
             depth = np.sum((x - p) * nrm, axis=-1)  # (num_envs, n)
             vn = np.sum(v * nrm, axis=-1)
-            vsn = np.sum(v_start * nrm, axis=-1)
+            dvn = np.sum((v - v_start) * nrm, axis=-1)  # inbound change this substep
             near = depth < self.eps
             hit = near & (vn < 0.0)
-            k_r = np.where(vsn >= RESTING_FRACTION * (vn - vsn), 0.0, kr)
-            v = np.where(hit[..., None], v - ((1.0 + k_r) * vn)[..., None] * nrm, v)
-            x = np.where((near & (depth < 0.0))[..., None], x - depth[..., None] * nrm, x)
+            behind = near & (depth < 0.0)
+            wall_speed2 = np.where(behind, vn * vn - 2.0 * (dvn / h) * depth, vn * vn)
+            resting = (wall_speed2 <= 0.0) | (vn >= 3.0 * dvn)
+            vn_new = np.where(resting, 0.0, kr * np.sqrt(np.maximum(wall_speed2, 0.0)))
+            v = np.where(hit[..., None], v + (vn_new - vn)[..., None] * nrm, v)
+            x = np.where(behind[..., None], x - depth[..., None] * nrm, x)
             contacts += int(hit.sum())
+            moved = moved or bool(behind.any())
+        if not moved:
+            return x, v, contacts
         if len(walls) < 2:
             return x, v, contacts
         for _ in range(MAX_COLLISION_PASSES):
@@ -250,7 +258,7 @@ class NumpySystem:
             else:
                 raise ValueError(f"integrator must be one of {list(INTEGRATORS)}, got {method!r}")
             t = t + h
-            x, v, hits = self.collide(x, v, v_start)
+            x, v, hits = self.collide(x, v, v_start, h)
             contacts += hits
         healthy = np.isfinite(x).all(axis=(1, 2)) & np.isfinite(v).all(axis=(1, 2))
         return x, v, t, contacts, healthy

@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one repetition, single env only")
     ap.add_argument("--env-id", default="particle_gym/ChainReach-v0")
-    ap.add_argument("--repeats", type=int, default=3, help="cold/warm pairs per scenario")
+    ap.add_argument("--repeats", type=int, default=2, help="cold/warm pairs per scenario")
     ap.add_argument("--vector", type=int, default=256,
                     help="num_envs of the gym.make_vec scenario (0: skip it)")
     args = ap.parse_args(argv)

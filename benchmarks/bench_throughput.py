@@ -97,7 +97,7 @@ def bench_single(make, args, rng):
     actions = action_buffer(env.action_space, None, rng)
     r = measure(single_runner(env, actions), args.target_s, args.repeats)
     env.close()
-    return r.best, r.median
+    return r.best, r.median, r.cpu_best
 
 
 def bench_vector(make, num_envs, args, rng):
@@ -106,7 +106,7 @@ def bench_vector(make, num_envs, args, rng):
     actions = action_buffer(envs.single_action_space, num_envs, rng)
     r = measure(vector_runner(envs, actions), args.target_s, args.repeats)
     envs.close()
-    return r.best * num_envs, r.median * num_envs
+    return r.best * num_envs, r.median * num_envs, r.cpu_best * num_envs
 
 
 def main(argv=None) -> int:
@@ -114,8 +114,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true",
                     help="0.1 s x 3 repeats, num_envs 1 and 1024 only: a smoke test, noisy")
     ap.add_argument("--env-id", default="particle_gym/ChainReach-v0")
-    ap.add_argument("--target-s", type=float, default=0.5, help="seconds per timed run")
-    ap.add_argument("--repeats", type=int, default=5, help="timed runs per figure; best is shown")
+    ap.add_argument("--target-s", type=float, default=0.4, help="seconds per timed run")
+    ap.add_argument("--repeats", type=int, default=7, help="timed runs per figure; best is shown")
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 16, 256, 1024],
                     help="num_envs of our vector env")
     ap.add_argument("--swimmer-vec", type=int, default=16,
@@ -137,11 +137,11 @@ def main(argv=None) -> int:
     print(f"protocol: best of {args.repeats} runs of ~{args.target_s} s (median beside it)")
     print()
     rng = np.random.default_rng(0)
-    rows = []  # [label, setting, api, num_envs, best, median]
+    rows = []  # [label, setting, api, num_envs, best, median, per CPU-second]
 
     def add(label, setting, api, num_envs, result):
-        best, median = result
-        rows.append([label, setting, api, num_envs, best, median])
+        best, median, cpu = result
+        rows.append([label, setting, api, num_envs, best, median, cpu])
         print(f"  {label} {setting} {api} {num_envs}: {fmt_rate(best)} env-steps/s "
               f"(load {load_average()})", file=sys.stderr, flush=True)
 
@@ -170,18 +170,24 @@ def main(argv=None) -> int:
                                      vectorization_mode="vector_entry_point"), n, args, rng))
 
     swimmer = next((r[4] for r in rows if r[0] == "Swimmer-v5" and r[3] == 1), None)
-    header = ["env", "setting", "API", "num_envs", "env-steps/s (best)", "(median)"]
+    swimmer_cpu = next((r[6] for r in rows if r[0] == "Swimmer-v5" and r[3] == 1), None)
+    header = ["env", "setting", "API", "num_envs", "env-steps/s (best)", "(median)",
+              "per CPU-s"]
     if swimmer:
-        header.append("vs Swimmer-v5 single")
+        header += ["vs Swimmer-v5 single", "(per CPU-s)"]
     table = []
-    for label, setting, api, n, best, median in rows:
-        row = [label, setting, api, str(n), fmt_rate(best), f"({fmt_rate(median)})"]
+    for label, setting, api, n, best, median, cpu in rows:
+        row = [label, setting, api, str(n), fmt_rate(best), f"({fmt_rate(median)})",
+               fmt_rate(cpu)]
         if swimmer:
-            row.append(f"{best / swimmer:.2f}x")
+            row += [f"{best / swimmer:.2f}x", f"({cpu / swimmer_cpu:.2f}x)"]
         table.append(row)
     print_table(header, table)
     print()
     print(f"default = the registered defaults; heavy = {HEAVY}")
+    print("per CPU-s: env steps per second of this process's CPU time (all threads), best run; "
+          "less sensitive than wall time to other processes on the machine, and for threaded "
+          "rows lower than the wall-clock rate by the parallel speed-up")
     print(f"load average at end: {load_average()}")
     if swimmer:
         ours1 = next(r[4] for r in rows if r[0] == short and r[1] == "default" and r[3] == 1
