@@ -107,11 +107,13 @@ def machine_header(packages: tuple[str, ...] = ("numpy", "numba", "gymnasium")) 
     import particle_gym
 
     package_dir = os.path.dirname(os.path.dirname(os.path.abspath(particle_gym.__file__)))
-    if os.path.realpath(package_dir) != os.path.realpath(root):
-        # e.g. a clean ``git archive`` export whose commit was written to EXPORTED_COMMIT
-        marker = os.path.join(package_dir, "EXPORTED_COMMIT")
-        exported = open(marker).read().strip() if os.path.exists(marker) else "unknown commit"
-        commit = f"{exported} (package imported from {package_dir}, not from {root})"
+    # a clean ``git archive`` export records its commit in EXPORTED_COMMIT
+    marker = os.path.join(package_dir, "EXPORTED_COMMIT")
+    if os.path.exists(marker):
+        with open(marker) as fh:
+            commit = f"{fh.read().strip()} (clean export at {package_dir})"
+    elif os.path.realpath(package_dir) != os.path.realpath(root):
+        commit = f"unknown (package imported from {package_dir}, not from {root})"
     return "\n".join([
         f"date: {datetime.datetime.now().isoformat(timespec='seconds')}",
         f"machine: {cpu_model()}, {os.cpu_count()} logical CPUs, {platform.system()} "
