@@ -1,0 +1,275 @@
+"""implicit_euler and auto substeps, piece by piece.
+
+The implicit substep against an independent dense solve: the matrix built here from
+finite-difference Jacobians of ``kernels.accumulate_forces`` and ``numpy.linalg.solve``; the O(n)
+block-tridiagonal path against the banded path; its order; its scratch. The Gershgorin bounds
+against the eigenvalues numpy finds for the linearised scene; ``stable_step`` against the closed
+forms of the module docstring; argument checks.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem, kernels
+from particle_gym.physics.substeps import (
+    IMPLICIT_MAX_H_OMEGA,
+    auto_substeps,
+    frequency_bounds,
+    stable_step,
+    stiffest_frequency,
+)
+
+CHAIN = [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5)]
+GRAPH = CHAIN + [(0, 3), (5, 1), (2, 5)]  # springs between non-neighbours: block bandwidth 4
+
+
+def random_model(rng, pairs, dim, damping=True, n=6):
+    b = ModelBuilder(dim=dim)
+    x = rng.uniform(-1.0, 1.0, (n, dim))
+    for i in range(n):
+        b.add_particle(x[i], rng.uniform(0.1, 2.0), rng.normal(0.0, 1.0, dim))
+    for i, j in pairs:
+        # rest length 0.8 |x_i - x_j|: every spring stretched, so no clamp is active
+        b.add_spring(i, j, stiffness=rng.uniform(10.0, 100.0),
+                     damping=rng.uniform(0.1, 1.0) if damping else 0.0,
+                     rest_length=0.8 * np.linalg.norm(x[i] - x[j]))
+    b.add_gravity(rng.normal(0.0, 5.0, dim))
+    b.add_drag(0.3)
+    b.add_wind(rng.normal(size=dim), rng.normal(size=dim), frequency=1.3)
+    return b.finalize()
+
+
+def without_damping(model):
+    """The same scene with kd = 0 (its df/dx is the elastic part the kernel linearises)."""
+    b = ModelBuilder(dim=model.dim)
+    for m, x, v in zip(model.particle_mass, model.initial_position, model.initial_velocity,
+                       strict=True):
+        b.add_particle(x, m, v)
+    for (i, j), ks, r in zip(model.spring_ij, model.spring_stiffness, model.spring_rest_length,
+                             strict=True):
+        b.add_spring(int(i), int(j), stiffness=ks, damping=0.0, rest_length=r)
+    for g in model.gravity:
+        b.add_gravity(g)
+    return b.finalize()
+
+
+def fd_jacobian(model, x, v, wrt, t=0.0, eps=1e-6):
+    """(n d, n d) central-difference Jacobian of the force with respect to x or v."""
+    n, d = x.shape
+    jac = np.zeros((n * d, n * d))
+    ctrl = np.zeros((n, d))
+    fp, fm = np.zeros((n, d)), np.zeros((n, d))
+    for col in range(n * d):
+        dx = np.zeros(n * d)
+        dx[col] = eps
+        dx = dx.reshape(n, d)
+        if wrt == "x":
+            kernels.accumulate_forces(x + dx, v, t, ctrl, model.kernel_arrays, fp)
+            kernels.accumulate_forces(x - dx, v, t, ctrl, model.kernel_arrays, fm)
+        else:
+            kernels.accumulate_forces(x, v + dx, t, ctrl, model.kernel_arrays, fp)
+            kernels.accumulate_forces(x, v - dx, t, ctrl, model.kernel_arrays, fm)
+        jac[:, col] = (fp - fm).ravel() / (2.0 * eps)
+    return jac
+
+
+def implicit_step(model, x, v, h, band, t=0.4):
+    n, d = x.shape
+    slots = max(kernels.NUM_SCRATCH_SLOTS, kernels._IMP_BAND + d * (band + 1))
+    scratch = np.zeros((slots, n, d))
+    x1, v1 = x.copy(), v.copy()
+    kernels.implicit_euler_substep(x1, v1, t, np.zeros((n, d)), h, model.kernel_arrays, scratch,
+                                   band)
+    return x1, v1
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("pairs", [CHAIN, GRAPH], ids=["chain", "graph"])
+def test_implicit_substep_equals_a_dense_solve_with_fd_jacobians(rng, pairs, dim):
+    """(M - h df/dv - h^2 df/dx) dv = h (f0 + h df/dx v0), x1 = x0 + h (v0 + dv), with df/dv of the
+    full scene and df/dx of its elastic part (the damping force's df/dx is left out by design)."""
+    model = random_model(rng, pairs, dim)
+    x, v = model.initial_position, model.initial_velocity
+    n = x.shape[0]
+    h, t = 0.05, 0.4
+    dfdv = fd_jacobian(model, x, v, "v", t)
+    dfdx = fd_jacobian(without_damping(model), x, v, "x", t)
+    f0 = np.zeros((n, dim))
+    kernels.accumulate_forces(x, v, t, np.zeros((n, dim)), model.kernel_arrays, f0)
+    mass = np.diag(np.repeat(model.particle_mass, dim))
+    dv = np.linalg.solve(mass - h * dfdv - h * h * dfdx, h * (f0.ravel() + h * dfdx @ v.ravel()))
+    dv = dv.reshape(n, dim)
+    band = kernels.spring_bandwidth(model.spring_ij)
+    assert band == (1 if pairs is CHAIN else 4)
+    # central differences of a smooth force: ~1e-9 relative
+    scale = np.abs(dv).max()
+    for b in sorted({band, 4, 5}):  # any stored bandwidth >= the graph's gives the same solve
+        x1, v1 = implicit_step(model, x, v, h, b, t)
+        np.testing.assert_allclose(v1 - v, dv, rtol=0, atol=1e-7 * scale)
+        np.testing.assert_allclose(x1, x + h * (v + dv), rtol=0, atol=1e-7 * scale * h)
+    assert scale > 0.1
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_chain_block_thomas_equals_the_banded_cholesky(rng, dim):
+    model = random_model(rng, CHAIN, dim)
+    x, v = model.initial_position, model.initial_velocity
+    x_chain, v_chain = implicit_step(model, x, v, 0.3, 1)
+    x_band, v_band = implicit_step(model, x, v, 0.3, 2)
+    np.testing.assert_allclose(v_chain, v_band, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(x_chain, x_band, rtol=1e-12, atol=1e-12)
+
+
+def test_implicit_euler_is_first_order():
+    # two particles on a damped spring along x: u'' = -k u - c u' (k = 2 ks/m, c = 2 kd/m)
+    ks, kd, m, u0 = 50.0, 0.4, 0.2, 0.1
+    k, c = 2.0 * ks / m, 2.0 * kd / m
+    b = ModelBuilder(dim=2)
+    b.add_particle([-0.5 * (1.0 + u0), 0.0], m)
+    b.add_particle([0.5 * (1.0 + u0), 0.0], m)
+    b.add_spring(0, 1, stiffness=ks, damping=kd, rest_length=1.0)
+    model = b.finalize()
+    g, wd = c / 2.0, math.sqrt(k - c * c / 4.0)
+    t = 1.0
+    exact = math.exp(-g * t) * (u0 * math.cos(wd * t) + g * u0 / wd * math.sin(wd * t))
+    errors = []
+    for n in (8000, 16000, 32000):  # asymptotic: successive orders 0.989, 0.995
+        system = ParticleSystem(model, integrator="implicit_euler")
+        system.step(t / n, n)
+        errors.append(abs(system.x[0, 1, 0] - system.x[0, 0, 0] - 1.0 - exact))
+    orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
+    print(f"implicit_euler errors {errors}, orders {orders}")
+    np.testing.assert_allclose(orders, 1.0, atol=0.05)
+    assert INTEGRATORS["implicit_euler"].order == 1
+
+
+def test_scratch_for_a_spring_graph_that_is_not_a_chain(rng):
+    model = random_model(rng, GRAPH, 3)
+    code = INTEGRATORS["implicit_euler"].code
+    assert kernels.scratch_slots(code, model.spring_ij, 3) == kernels._IMP_BAND + 3 * 5
+    assert kernels.scratch_slots(code, model.spring_ij[:5], 3) == kernels.NUM_SCRATCH_SLOTS
+    assert kernels.scratch_slots(INTEGRATORS["rk4"].code, model.spring_ij, 3) == (
+        kernels.NUM_SCRATCH_SLOTS)
+    system = ParticleSystem(model, integrator="implicit_euler")  # allocates what it needs
+    system.step(0.01, 10)
+    assert np.all(np.isfinite(system.x))
+    # a scratch too small is refused, not overrun
+    x, v = model.initial_position.copy(), model.initial_velocity.copy()
+    small = np.zeros((kernels.NUM_SCRATCH_SLOTS,) + x.shape)
+    with pytest.raises(ValueError, match="scratch too small"):
+        kernels.advance_system(code, x, v, 0.0, np.zeros_like(x), 0.01, 1, model.kernel_arrays,
+                               model.wall_arrays, small)
+    with pytest.raises(ValueError, match="slots must be >= "):
+        kernels.new_scratch(1, 6, 3, slots=3)
+
+
+# --- the bounds of substeps.py ----------------------------------------------------------------
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("pairs", [CHAIN, GRAPH], ids=["chain", "graph"])
+def test_gershgorin_bounds_hold_for_the_linearised_scene(rng, pairs, dim):
+    """omega_max^2 >= every eigenvalue of M^-1/2 K M^-1/2 (K = -df/dx, elastic part) and the
+    damping bounds enclose the eigenvalues of M^-1/2 C M^-1/2 (C = -df/dv)."""
+    model = random_model(rng, pairs, dim)
+    x, v = model.initial_position, model.initial_velocity
+    inv_sqrt_m = np.repeat(model.particle_mass, dim) ** -0.5
+    stiff = -fd_jacobian(without_damping(model), x, v, "x") * np.outer(inv_sqrt_m, inv_sqrt_m)
+    damp = -fd_jacobian(model, x, v, "v") * np.outer(inv_sqrt_m, inv_sqrt_m)
+    bounds = frequency_bounds(model)
+    k_max = np.linalg.eigvalsh(0.5 * (stiff + stiff.T)).max()
+    c_eig = np.linalg.eigvalsh(0.5 * (damp + damp.T))
+    print(f"omega_max {math.sqrt(k_max):.3f} <= bound {bounds.omega_max:.3f}; damping "
+          f"[{c_eig.min():.3f}, {c_eig.max():.3f}] in [{bounds.damping_min:.3f}, "
+          f"{bounds.damping_max:.3f}]")
+    assert k_max <= bounds.omega_max ** 2 * (1.0 + 1e-6)
+    assert bounds.omega_max ** 2 < 4.0 * k_max  # and not absurdly loose
+    assert bounds.damping_min * (1.0 - 1e-6) <= c_eig.min()
+    assert c_eig.max() <= bounds.damping_max * (1.0 + 1e-6)
+    assert stiffest_frequency(model) == bounds.omega_max
+
+
+def test_attractor_adds_its_largest_gradient():
+    b = ModelBuilder(dim=2)
+    b.add_particle([0.0, 0.0], 0.5)
+    b.add_attractor([0.0, 0.0], strength=2.0, softening=0.1)
+    # at the centre the acceleration gradient is -s/e^3 I: omega^2 = 2 / 1e-3
+    assert stiffest_frequency(b.finalize()) == pytest.approx(math.sqrt(2.0 / 1e-3), rel=1e-12)
+
+
+def two_particles(ks, kd=0.0, drag=0.0, m=1.0):
+    b = ModelBuilder(dim=2)
+    b.add_particle([0.0, 0.0], m)
+    b.add_particle([1.0, 0.0], m)
+    b.add_spring(0, 1, stiffness=ks, damping=kd)
+    if drag:
+        b.add_drag(drag)
+    return b.finalize()
+
+
+def test_stable_step_matches_the_closed_forms():
+    model = two_particles(50.0, kd=2.0, drag=0.3)
+    bounds = frequency_bounds(model)
+    w, cmax, cmin = bounds.omega_max, bounds.damping_max, bounds.damping_min
+    assert (w, cmax, cmin) == pytest.approx((10.0, 4.3, 0.3))
+    # semi-implicit Euler: (h w)^2 + 2 h c <= 4 at the corner (w, c_max)
+    assert stable_step("semi_implicit_euler", bounds) == pytest.approx(
+        4.0 / (cmax + math.sqrt(cmax ** 2 + 4.0 * w ** 2)), rel=1e-6)
+    # explicit Euler: h w^2 <= c_min and h c_max <= 2
+    assert stable_step("euler", bounds) == pytest.approx(min(cmin / w ** 2, 2.0 / cmax),
+                                                         rel=1e-6)
+    # pure damping (a particle with drag): real-axis limits 2 (euler, semi-implicit, midpoint),
+    # 2.785 (rk4), 1 (verlet, which evaluates damping at v + h a)
+    b = ModelBuilder(dim=2)
+    b.add_particle([0.0, 0.0], 2.0)
+    b.add_drag(6.0)
+    drag_only = frequency_bounds(b.finalize())
+    for name, limit in (("euler", 2.0), ("semi_implicit_euler", 2.0), ("midpoint", 2.0),
+                        ("rk4", 2.785293563), ("verlet", 1.0)):
+        assert stable_step(name, drag_only) * 3.0 == pytest.approx(limit, rel=1e-6), name
+    assert stable_step("implicit_euler", bounds) == math.inf
+    # nothing stiff, nothing damped: any step
+    b = ModelBuilder(dim=2)
+    b.add_particle([0.0, 0.0], 1.0)
+    b.add_gravity([0.0, -9.81])
+    free = b.finalize()
+    assert all(stable_step(name, frequency_bounds(free)) == math.inf for name in INTEGRATORS)
+    assert all(auto_substeps(free, name, 0.05) == 1 for name in INTEGRATORS)
+
+
+def test_auto_substeps_counts():
+    # undamped spring, omega = 10 rad/s, ctrl_dt = 0.05 s, safety 0.5:
+    # rk4 h <= 0.5 * 2.83 / 10 -> ceil(0.05 / 0.1414) = 1; at ks = 5e4 omega = 316: 12
+    assert auto_substeps(two_particles(50.0), "rk4", 0.05) == 1
+    assert auto_substeps(two_particles(5e4), "rk4", 0.05) == math.ceil(
+        0.05 * math.sqrt(1e5) / (0.5 * 2.0 * math.sqrt(2.0)))
+    assert auto_substeps(two_particles(5e4), "verlet", 0.05) == math.ceil(
+        0.05 * math.sqrt(1e5) / (0.5 * 2.0))
+    assert auto_substeps(two_particles(5e4), "implicit_euler", 0.05) == math.ceil(
+        0.05 * math.sqrt(1e5) / IMPLICIT_MAX_H_OMEGA)
+    assert auto_substeps(two_particles(5e4), "rk4", 0.05, safety=1.0) < auto_substeps(
+        two_particles(5e4), "rk4", 0.05)
+
+
+@pytest.mark.parametrize("name", ["euler", "midpoint"])
+def test_auto_substeps_refuses_when_no_step_is_stable(name):
+    with pytest.raises(ValueError, match=f"{name} is unstable at every step size"):
+        auto_substeps(two_particles(50.0), name, 0.05)
+    with pytest.raises(ValueError, match="more than max_substeps = 10"):
+        auto_substeps(two_particles(5e4, drag=0.1), name, 0.05, max_substeps=10)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(integrator="rk5"), "integrator must be one of"),
+    (dict(ctrl_dt=0.0), "ctrl_dt must be in"),
+    (dict(safety=1.5), "safety must be in"),
+    (dict(safety=0.0), "safety must be in"),
+    (dict(max_substeps=0), "max_substeps must be an integer"),
+])
+def test_auto_substeps_argument_checks(kwargs, message):
+    args = dict(model=two_particles(50.0), integrator="rk4", ctrl_dt=0.05) | kwargs
+    with pytest.raises(ValueError, match=message):
+        auto_substeps(**args)
