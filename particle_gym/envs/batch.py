@@ -19,6 +19,7 @@ from gymnasium import spaces
 
 from particle_gym.envs import step_kernel
 from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem, kernels
+from particle_gym.physics.substeps import auto_substeps
 from particle_gym.physics.system import PARALLEL_MIN_ENVS
 from particle_gym.physics.validation import (
     check_choice,
@@ -54,7 +55,7 @@ class ChainParams:
     restitution: float = 0.8
     box_size: float | tuple = 2.0
     ctrl_dt: float = 0.05
-    substeps: int = 5
+    substeps: int | str = 5
     integrator: str = "rk4"
     max_force: float = 1.5
     actuated: str = "all"
@@ -89,7 +90,13 @@ class ChainParams:
                 "chain "
                 f"starts straight inside the box, got {chain_length:g} m")
         check_positive("ctrl_dt", self.ctrl_dt)
-        check_int("substeps", self.substeps, 1, 100_000)
+        if self.substeps != "auto":
+            try:
+                check_int("substeps", self.substeps, 1, 100_000)
+            except ValueError:
+                raise InvalidArgumentError(
+                    f"substeps must be an integer in [1, 100000] or 'auto', got {self.substeps!r}"
+                ) from None
         check_choice("integrator", self.integrator, INTEGRATORS)
         check_nonnegative("max_force", self.max_force)
         check_choice("actuated", self.actuated, ("head", "all"))
@@ -154,7 +161,15 @@ class ChainBatch:
         self.actuated_index = np.arange(p.n_particles if p.actuated == "all" else 1)
         self.n_actuated = len(self.actuated_index)
         self.action_dim = self.n_actuated * d
-        self.h = p.ctrl_dt / p.substeps
+        # substeps="auto": the fewest that keep the integrator stable on this scene (issue 6)
+        if p.substeps == "auto":
+            try:
+                self.substeps = auto_substeps(self.model, p.integrator, p.ctrl_dt)
+            except ValueError as exc:
+                raise InvalidArgumentError(str(exc)) from None
+        else:
+            self.substeps = p.substeps
+        self.h = p.ctrl_dt / self.substeps
         self.speed_limit = self._speed_limit()
         self.system = ParticleSystem(self.model, num_envs, p.integrator)
         self.single_action_space = spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
@@ -295,7 +310,7 @@ class ChainBatch:
         p = self.params
         sys = self.system
         self._step_kernel(sys._method, sys.x, sys.v, sys.t, sys.control, action,
-                          self.actuated_index, p.max_force, self.h, p.substeps, sys._params,
+                          self.actuated_index, p.max_force, self.h, self.substeps, sys._params,
                           sys._walls, sys._scratch, self.speed_limit, self.energy_slack,
                           self._x_before, self._v_before, self.last_action, self._contacts,
                           self._diverged, self._energy, self.energy_budget)
@@ -316,7 +331,7 @@ class ChainBatch:
     def reset_info(self) -> dict:
         """Info of a reset: ``energy`` (J) and the ``substeps`` per step in use."""
         return {"energy": self._energy.sum(axis=1),
-                "substeps": np.full(self.num_envs, self.params.substeps)}
+                "substeps": np.full(self.num_envs, self.substeps)}
 
     # --- state access (the handout's get/set state, per env) ----------
 
