@@ -352,6 +352,11 @@ def substep_table(model, args, batch: int):
 
 
 def crossover_table(args, settings):
+    """Serial vs parallel=True at each size; parallel also with numba limited to 1 thread, which
+    separates what the prange version's code costs from what the second thread brings."""
+    import numba
+
+    threads = numba.get_num_threads()
     rows = []
     suggestions = {}
     for label, n_particles, name, per_call in settings:
@@ -359,13 +364,18 @@ def crossover_table(args, settings):
         speedups = []
         for num_envs in args.sizes:
             serial, _ = rate_compiled(model, name, num_envs, False, per_call, args)
+            numba.set_num_threads(1)
+            try:
+                par1, _ = rate_compiled(model, name, num_envs, True, per_call, args)
+            finally:
+                numba.set_num_threads(threads)
             par, _ = rate_compiled(model, name, num_envs, True, per_call, args)
-            # system-steps/s: num_envs systems each advanced by one call of per_call substeps
-            s_steps, p_steps = serial * num_envs / per_call, par * num_envs / per_call
             speedups.append(par / serial)
-            rows.append([label, str(num_envs), fmt_rate(s_steps), fmt_rate(p_steps),
-                         f"{par / serial:.2f}", f"{1e6 * per_call / serial:.1f}",
-                         f"{1e6 * per_call / par:.1f}"])
+            # system-steps/s: num_envs systems each advanced by one call of per_call substeps
+            rows.append([label, str(num_envs), fmt_rate(serial * num_envs / per_call),
+                         fmt_rate(par1 * num_envs / per_call), fmt_rate(par * num_envs / per_call),
+                         f"{par1 / serial:.2f}", f"{par / par1:.2f}", f"{par / serial:.2f}",
+                         f"{1e6 * per_call / serial:.1f}", f"{1e6 * per_call / par:.1f}"])
         # smallest size from which parallel wins at every larger measured size
         crossover = None
         for i, num_envs in enumerate(args.sizes):
@@ -443,8 +453,12 @@ def main(argv=None) -> int:
     settings = [("default: 4 particles, rk4, 5 substeps/call", 4, "rk4", 5),
                 ("heavy: 10 particles, rk4, 10 substeps/call", 10, "rk4", 10)]
     rows, suggestions = crossover_table(args, settings)
-    print_table(["setting", "num_envs", "serial sys-steps/s", "parallel sys-steps/s",
-                 "par/ser", "serial us/call", "parallel us/call"], rows)
+    print_table(["setting", "num_envs", "serial sys-steps/s", "parallel, 1 thread",
+                 "parallel", "par1/ser", "par/par1", "par/ser", "serial us/call",
+                 "parallel us/call"], rows)
+    print()
+    print("par1/ser: the prange kernel on 1 thread vs the serial kernel (code, not threads); "
+          "par/par1: what the threads add; par/ser: the two together")
     print()
     for label, n in suggestions.items():
         print(f"parallel pays from num_envs = {n} on ({label})" if n else
