@@ -4,7 +4,7 @@
 # train_freq call collects n_envs transitions, then runs gradient_steps updates.
 
 particle_gym/ChainReach-v0: &chain-defaults
-  n_timesteps: !!float 1e5
+  n_timesteps: !!float 5e4
   n_envs: 4
   policy: MlpPolicy
   normalize:
