@@ -110,14 +110,17 @@ def oracle_accel(scene, x, v, t, ctrl):
     return oracle_forces(scene, x, v, t, ctrl) / np.array(scene["mass"])[:, None]
 
 
-def oracle_collide(scene, x, v, v_start):
-    """Collisions at the end of a substep, particle by particle (they are independent), walls in
-    the order they were added; ``v_start`` is the velocity at the start of the substep.
+def oracle_collide(scene, x, v, v_start, h):
+    """Collisions at the end of a substep of ``h`` s, particle by particle (they are
+    independent), walls in the order they were added; ``v_start`` is the velocity at the start
+    of the substep.
 
-    Handout detection and response, except resting contact (documented in
-    ``kernels.collide_substep``): a particle that was not heading into the wall at the start of
-    the substep gets k_r = 0. Then, for walls meeting at less than 90 degrees, passes over the
-    walls repeat until the particle is behind none (by more than 1e-12 m)."""
+    Handout detection and response V' = V_T - k_r V_N, with the two refinements documented in
+    ``kernels.collide_substep``: V_N is the normal speed at the wall, |V_N,wall|^2 = V_N^2 - 2 a_N D
+    for a particle found a depth D behind it (a_N = N.(V - V_start)/h), and resting contact
+    (k_r = 0) when that is <= 0 or the inbound speed is at most 3 times what the substep added.
+    Then, for walls meeting at less than 90 degrees, passes over the walls repeat until the
+    particle is behind none (by more than 1e-12 m)."""
     x, v = x.copy(), v.copy()
     contacts = 0
     walls = [(np.array(p), np.array(nr) / np.linalg.norm(nr), kr) for p, nr, kr in scene["walls"]]
@@ -125,10 +128,12 @@ def oracle_collide(scene, x, v, v_start):
         for p, nrm, kr in walls:
             depth = (x[i] - p) @ nrm
             if depth < scene["eps"] and nrm @ v[i] < 0.0:  # within eps and heading in
-                v_n = (nrm @ v[i]) * nrm  # V_N = (N . V) N
-                v_t = v[i] - v_n  # V_T = V - V_N
-                resting = nrm @ v_start[i] >= 0.0
-                v[i] = v_t - (0.0 if resting else kr) * v_n  # V' = V_T - k_r V_N
+                vn = nrm @ v[i]
+                v_t = v[i] - vn * nrm  # V_T = V - V_N
+                dvn = nrm @ (v[i] - v_start[i])  # a_N h
+                wall_speed2 = vn ** 2 - 2.0 * (dvn / h) * depth if depth < 0.0 else vn ** 2
+                resting = wall_speed2 <= 0.0 or vn >= 3.0 * dvn
+                v[i] = v_t + (0.0 if resting else kr * np.sqrt(wall_speed2)) * nrm
                 contacts += 1
             if depth < 0.0:
                 x[i] = x[i] - depth * nrm  # back onto the plane
@@ -138,10 +143,9 @@ def oracle_collide(scene, x, v, v_start):
                 depth = (x[i] - p) @ nrm
                 if depth < -1e-12:
                     moved = True
-                    if nrm @ v[i] < 0.0:
+                    if nrm @ v[i] < 0.0:  # a repeated pass adds no contact
                         v_n = (nrm @ v[i]) * nrm
                         v[i] = v[i] - v_n - kr * v_n
-                        contacts += 1
                     x[i] = x[i] - depth * nrm
             if not moved:
                 break
@@ -174,7 +178,7 @@ def oracle_substep(scene, method, x, v, t, ctrl, h):
         v1 = v + 0.5 * h * (a0 + acc(x1, v + h * a0, t + h))
     else:
         raise AssertionError(method)
-    return oracle_collide(scene, x1, v1, v)
+    return oracle_collide(scene, x1, v1, v, h)
 
 
 # --- kernels against the oracle --------------------------------------------------------------

@@ -181,7 +181,8 @@ def collide_substep(x, v, v_start, h, walls):
       H is a real impact while sqrt(2 g H) > 3 g h, i.e. H > 4.5 g h^2 (4 mm at h = 10 ms,
       4e-5 m at 1 ms); lower bounces end in rest.
 
-    Returns the number of contacts (resting ones included).
+    Returns the number of contacts (resting ones included; at most one per particle and wall in
+    the first pass, the repeated position passes add none).
     """
     point, normal, restitution, eps = walls
     n, d = x.shape
@@ -225,10 +226,10 @@ def collide_substep(x, v, v_start, h, walls):
                 if depth < -PENETRATION_TOLERANCE:
                     penetrating = True
                     if vn < 0.0:
+                        # not counted again: the impacts of this substep were counted above
                         impulse = (1.0 + restitution[w]) * vn
                         for k in range(d):
                             v[i, k] -= impulse * normal[w, k]
-                        contacts += 1
                     for k in range(d):
                         x[i, k] -= depth * normal[w, k]
         if not penetrating:
