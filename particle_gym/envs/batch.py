@@ -17,7 +17,6 @@ from dataclasses import dataclass
 import numpy as np
 from gymnasium import spaces
 
-from particle_gym.envs import step_kernel
 from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem, kernels
 from particle_gym.physics.substeps import auto_substeps
 from particle_gym.physics.system import PARALLEL_MIN_ENVS
@@ -206,7 +205,9 @@ class ChainBatch:
         return 10.0 * math.sqrt(2.0 * a_max * diag) + 1.0
 
     def _pick_step_kernel(self):
-        return step_kernel.step_batch_parallel if self._parallel else step_kernel.step_batch
+        if self._parallel:
+            return kernels.control_and_advance_batch_parallel
+        return kernels.control_and_advance_batch
 
     def __getstate__(self):
         # numba dispatchers pickle as code and would recompile without the cache: drop and re-pick
@@ -302,9 +303,10 @@ class ChainBatch:
     def step(self, action: np.ndarray):
         """Apply ``action`` (num_envs, action_dim), clipped to [-1, 1], advance ctrl_dt, score.
 
-        One compiled call (``step_kernel.step_batch``) maps the action to control forces, runs the
-        integrator with collisions, and puts a system that turned non-finite or too fast back to its
-        state before the step, reporting it ``diverged`` (and terminated).
+        One compiled call (``physics.kernels.control_and_advance_batch``) maps the action to
+        control forces, runs the integrator with collisions, and puts a system that turned
+        non-finite, too fast or too energetic back to its state before the step, reporting it
+        ``diverged`` (and terminated).
         Returns (obs, reward, terminated, info), each leading with the batch axis.
         """
         p = self.params

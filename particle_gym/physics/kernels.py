@@ -683,3 +683,88 @@ def new_scratch(num_envs: int, num_particles: int, dim: int,
     if slots < NUM_SCRATCH_SLOTS:
         raise ValueError(f"slots must be >= {NUM_SCRATCH_SLOTS}, got {slots}")
     return np.zeros((num_envs, slots, num_particles, dim))
+
+
+# --- the env step: action -> control -> physics -> divergence guard -> energy ----------------
+# One compiled call per env step for the whole batch (the per-call Python overhead, not the
+# physics, dominates a small chain's step). It lives here, beside the kernels it calls, because
+# numba's cache only notices changes to a function's own file.
+
+@njit(cache=True)
+def _control_and_advance_guarded(
+        e, method, x, v, t, control, action, actuated, max_force, h, num_substeps, params, walls,
+        scratch, speed_limit, energy_slack, x_before, v_before, clipped, contacts, diverged,
+        energy, energy_budget):
+    """Env e of ``control_and_advance_batch``."""
+    n, d = x.shape[1], x.shape[2]
+    # control force on each actuated particle: max_force * clip(action, -1, 1)
+    for j in range(actuated.shape[0]):
+        for k in range(d):
+            a = min(1.0, max(-1.0, action[e, j * d + k]))
+            clipped[e, j * d + k] = a
+            control[e, actuated[j], k] = max_force * a
+    x_before[e] = x[e]
+    v_before[e] = v[e]
+    t_end, contacts[e] = advance_system(method, x[e], v[e], t[e], control[e], h,
+                                                num_substeps, params, walls, scratch[e])
+    healthy = _check_finite_and_slow(x[e], v[e], speed_limit)
+    if healthy:
+        batch_energy(x[e:e + 1], v[e:e + 1], params, energy[e:e + 1])
+        # Energy budget: only the control force can add energy (gravity and springs conserve
+        # it; drag, damping and walls dissipate), so E(t) <= E(reset) + W_control. The control
+        # is constant over the step: W = sum_i F_i . (x_i(t + dt) - x_i(t)).
+        work = 0.0
+        for i in range(n):
+            for k in range(d):
+                work += control[e, i, k] * (x[e, i, k] - x_before[e, i, k])
+        budget = energy_budget[e] + work
+        total = energy[e, 0] + energy[e, 1] + energy[e, 2]
+        # "far beyond": more than twice the budget plus a slack for integration error
+        healthy = total <= 2.0 * max(budget, 0.0) + energy_slack
+        if healthy:
+            energy_budget[e] = budget
+    if healthy:
+        t[e] = t_end
+    else:
+        # never hand a non-finite or runaway state to the user: restore the step's start
+        x[e] = x_before[e]
+        v[e] = v_before[e]
+        contacts[e] = 0  # the rolled-back step had no impacts
+        batch_energy(x[e:e + 1], v[e:e + 1], params, energy[e:e + 1])
+    diverged[e] = not healthy
+
+
+@njit(cache=True)
+def control_and_advance_batch(
+        method, x, v, t, control, action, actuated, max_force, h, num_substeps, params, walls,
+        scratch, speed_limit, energy_slack,
+        # outputs and state kept between calls
+        x_before, v_before, clipped, contacts, diverged, energy, energy_budget):
+    """Step every env of the batch; arrays lead with the batch axis (``envs.batch.ChainBatch``).
+
+    Inputs: ``action`` (num_envs, n_actuated * d) raw actions (finite, checked by the caller),
+    ``actuated`` (n_actuated,) particle indices, ``max_force`` N, ``speed_limit`` m/s,
+    ``energy_slack`` J. Outputs: ``clipped`` actions, ``contacts`` (num_envs,), ``diverged``
+    (num_envs,), ``energy`` (num_envs, 3) J; ``energy_budget`` (num_envs,) J is updated in place.
+    A system is diverged when its state is non-finite, a speed exceeds ``speed_limit``, or its
+    energy exceeds twice its budget plus ``energy_slack``.
+    """
+    for e in range(x.shape[0]):
+        _control_and_advance_guarded(
+            e, method, x, v, t, control, action, actuated, max_force, h, num_substeps, params,
+            walls, scratch, speed_limit, energy_slack, x_before, v_before, clipped, contacts,
+            diverged, energy, energy_budget)
+
+
+@njit(cache=True, parallel=True)
+def control_and_advance_batch_parallel(
+        method, x, v, t, control, action, actuated, max_force, h, num_substeps, params, walls,
+        scratch, speed_limit, energy_slack,
+        # outputs and state kept between calls
+        x_before, v_before, clipped, contacts, diverged, energy, energy_budget):
+    """``control_and_advance_batch`` with the batch axis split over threads."""
+    for e in prange(x.shape[0]):
+        _control_and_advance_guarded(
+            e, method, x, v, t, control, action, actuated, max_force, h, num_substeps, params,
+            walls, scratch, speed_limit, energy_slack, x_before, v_before, clipped, contacts,
+            diverged, energy, energy_budget)
