@@ -404,7 +404,9 @@ def main(argv=None) -> int:
                     help="substeps of the agreement check (default 100 = 1 s simulated)")
     ap.add_argument("--tolerance", type=float, default=1e-12,
                     help="max abs difference allowed in the agreement check (m, m/s)")
-    ap.add_argument("--check-only", action="store_true", help="run only the agreement check")
+    ap.add_argument("--only", choices=["check", "speed", "crossover"], nargs="+",
+                    default=["check", "speed", "crossover"],
+                    help="sections to run (default all three; the check always runs)")
     args = ap.parse_args(argv)
     if args.quick:
         args.target_s, args.repeats = 0.05, 3
@@ -428,8 +430,21 @@ def main(argv=None) -> int:
                  "contacts compiled / numpy", f"<= {args.tolerance:g}"], rows)
     agree = all(r[-1] == "ok" for r in rows)
     print()
-    if args.check_only:
-        return 0 if agree else 1
+    if not agree:
+        print("AGREEMENT CHECK FAILED: the numpy figures would not measure the same step",
+              file=sys.stderr)
+        return 1
+
+    if "speed" in args.only:
+        speed_section(model, args)
+    if "crossover" in args.only:
+        crossover_section(args)
+    print(f"load average at end: {load_average()}")
+    return 0
+
+
+def speed_section(model, args) -> None:
+    import numba
 
     print(f"## 2. Substeps per second, 10-particle chain, {args.substeps_per_call} substeps per "
           f"call (best of {args.repeats}; median in brackets)")
@@ -448,6 +463,8 @@ def main(argv=None) -> int:
     print(f"threading layer: {numba.threading_layer()}")
     print()
 
+
+def crossover_section(args) -> None:
     print(f"## 3. Serial vs parallel=True over the batch (best of {args.repeats})")
     print()
     settings = [("default: 4 particles, rk4, 5 substeps/call", 4, "rk4", 5),
@@ -463,12 +480,7 @@ def main(argv=None) -> int:
     for label, n in suggestions.items():
         print(f"parallel pays from num_envs = {n} on ({label})" if n else
               f"parallel never paid at the measured sizes ({label})")
-    print(f"load average at end: {load_average()}")
-    if not agree:
-        print("AGREEMENT CHECK FAILED: the numpy figures above do not measure the same step",
-              file=sys.stderr)
-        return 1
-    return 0
+    print()
 
 
 if __name__ == "__main__":
