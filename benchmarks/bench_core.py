@@ -134,8 +134,9 @@ class NumpySystem:
         (only when D < 0), is reflected: N.V' = k_r V_N,wall; resting contact (V_N,wall^2 <= 0 or
         N.V >= 3 N.(V - V_start)) gets N.V' = 0. Behind the wall, D < 0: X' = X - D N. Then, if
         something was moved and there are 2 walls or more, repeated passes (V' = V - (1 + k_r)
-        (N.V) N, projection) while a particle is deeper than PENETRATION_TOLERANCE behind a wall,
-        at most MAX_COLLISION_PASSES times.
+        (N.V) N, projection; no contacts counted) while a particle is deeper than
+        PENETRATION_TOLERANCE behind a wall, at most MAX_COLLISION_PASSES times. (In the
+        benchmark's box the walls meet at right angles and these passes never change anything.)
         """
         contacts = 0
         moved = False
@@ -170,7 +171,7 @@ class NumpySystem:
                 hit = behind & (vn < 0.0)
                 v = np.where(hit[..., None], v - ((1.0 + kr) * vn)[..., None] * nrm, v)
                 x = np.where(behind[..., None], x - depth[..., None] * nrm, x)
-                contacts += int(hit.sum())
+                # not counted: the first pass counted this substep's impacts
             if not penetrating:
                 break
         return x, v, contacts
