@@ -1,0 +1,602 @@
+"""Work-precision report: what each integrator and substep count costs and what it buys.
+
+For every scene (``scenes.py``), every integrator and every substep count per action on a
+sqrt(2)-spaced grid, the scene is run through ``ParticleSystem.step`` (one call per action, as
+the envs do) and measured against a ``solve_ivp`` DOP853 reference (``reference.py``):
+
+* final-time position error: max over particles and axes of |x(T) - x_ref(T)|, m;
+* energy error: max over the action boundaries of |E - E_ref| / E_scale, E_scale = the largest
+  kinetic energy of the reference trajectory (the energy in motion);
+* force evaluations: evals per substep x substeps x actions (+1 per action for Verlet);
+* wall time per simulated second: the minimum of ``repeats`` (>= 5) timed runs after a warm-up;
+* failures: a non-finite state or a particle farther than 100 scene sizes from its start, or
+  faster than 1e5 m/s, at any action boundary. They stay in the tables and plots.
+
+From these: fitted convergence orders (least-squares slope of log error against log h where the
+error is between 100x the reference's own error and 1e-2 m), the Pareto front of error against
+wall time, and the cheapest integrator and substep count for 1e-2, 1e-3 and 1e-4 m.
+
+Run ``python -m particle_gym.bench accuracy --help``.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime
+import math
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from particle_gym.bench import reference as ref
+from particle_gym.bench.scenes import Scene, all_scenes, bounce, swing
+from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
+from particle_gym.physics.substeps import auto_substeps
+
+TARGETS = (1e-2, 1e-3, 1e-4)  # m
+COLORS = {"euler": "#d62728", "semi_implicit_euler": "#ff7f0e", "midpoint": "#9467bd",
+          "rk4": "#1f77b4", "verlet": "#2ca02c", "implicit_euler": "#8c564b"}
+MARKERS = {"euler": "v", "semi_implicit_euler": "s", "midpoint": "D", "rk4": "o",
+           "verlet": "^", "implicit_euler": "P"}
+
+
+@dataclass
+class Run:
+    """One (scene, integrator, substeps) measurement."""
+
+    scene: str
+    integrator: str
+    substeps: int
+    h: float
+    position_error: float
+    energy_error: float
+    evals: int
+    seconds_per_sim_second: float
+    status: str  # "ok", "nan" or "escape"
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+def force_evaluations(integrator: str, substeps: int, actions: int) -> int:
+    info = INTEGRATORS[integrator]
+    extra = 1 if integrator == "verlet" else 0  # the first evaluation of each call
+    return actions * (info.evals_per_substep * substeps + extra)
+
+
+def _simulate(system: ParticleSystem, scene: Scene, substeps: int, record: bool):
+    system.x[0] = scene.x0
+    system.v[0] = scene.v0
+    system.t[0] = 0.0
+    h = scene.ctrl_dt / substeps
+    xs, vs = [], []
+    start = time.perf_counter()
+    for k in range(scene.num_actions):
+        system.control[0] = scene.controls[k]
+        system.step(h, substeps)
+        if record:
+            xs.append(system.x[0].copy())
+            vs.append(system.v[0].copy())
+    return time.perf_counter() - start, xs, vs
+
+
+def measure(scene: Scene, integrator: str, substeps: int, reference: ref.Reference,
+            energy_scale: float, repeats: int, system: ParticleSystem | None = None) -> Run:
+    system = system or ParticleSystem(scene.model, 1, integrator)
+    _, xs, vs = _simulate(system, scene, substeps, record=True)  # warm-up and the errors
+    status = "ok"
+    with np.errstate(all="ignore"):
+        for x, v in zip(xs, vs, strict=True):
+            if not (np.all(np.isfinite(x)) and np.all(np.isfinite(v))):
+                status = "nan"
+                break
+            if (np.abs(x - scene.x0).max() > 100.0 * scene.size or np.abs(v).max() > 1e5):
+                status = "escape"
+                break
+    if status == "ok":
+        position_error = float(np.abs(xs[-1] - reference.x[-1]).max())
+        energy_error = max(
+            abs(scene.energy(x, v) - scene.energy(xr, vr)) / energy_scale
+            for x, v, xr, vr in zip(xs, vs, reference.x[1:], reference.v[1:], strict=True))
+    else:
+        position_error = energy_error = math.nan
+    best = min(_simulate(system, scene, substeps, record=False)[0] for _ in range(repeats))
+    return Run(scene.name, integrator, substeps, scene.ctrl_dt / substeps, position_error,
+               float(energy_error), force_evaluations(integrator, substeps, scene.num_actions),
+               best / scene.duration, status)
+
+
+# --- analysis --------------------------------------------------------------------------------
+
+def fitted_order(runs: list[Run], floor: float) -> tuple[float | None, int]:
+    """Least-squares slope of log(error) against log(h) over the runs whose error lies in
+    [max(1e-11, 100 floor), 1e-2] m; (None, k) with fewer than 3 such runs."""
+    low = max(1e-11, 100.0 * floor)
+    pts = [(r.h, r.position_error) for r in runs if r.ok and low <= r.position_error <= 1e-2]
+    if len(pts) < 3:
+        return None, len(pts)
+    h, e = np.log(np.array(pts)).T
+    return float(np.polyfit(h, e, 1)[0]), len(pts)
+
+
+def pareto_front(runs: list[Run]) -> list[Run]:
+    """Runs no other run beats in both wall time and position error (ascending time)."""
+    front, best = [], math.inf
+    for r in sorted((r for r in runs if r.ok), key=lambda r: (r.seconds_per_sim_second,
+                                                               r.position_error)):
+        if r.position_error < best:
+            front.append(r)
+            best = r.position_error
+    return front
+
+
+def cheapest(runs: list[Run], target: float) -> Run | None:
+    """The fastest run with a position error <= ``target`` (m)."""
+    ok = [r for r in runs if r.ok and r.position_error <= target]
+    return min(ok, key=lambda r: r.seconds_per_sim_second) if ok else None
+
+
+# --- reference checks --------------------------------------------------------------------------
+
+def oscillator_check(zeta: float) -> float:
+    """max relative error of the DOP853 reference on a damped two-particle spring against
+    its closed form u(t) at the action boundaries (u in units of the initial stretch)."""
+    ks, m, u0, t_end = 1e3, 0.1, 0.02, 1.0
+    omega = math.sqrt(2.0 * ks / m)
+    kd = zeta * omega * m  # u'' + (2 kd/m) u' + omega^2 u = 0, 2 kd/m = 2 zeta omega
+    b = ModelBuilder(dim=2)
+    b.add_particle([-0.5 * (0.2 + u0), 0.0], m)
+    b.add_particle([0.5 * (0.2 + u0), 0.0], m)
+    b.add_spring(0, 1, stiffness=ks, damping=kd, rest_length=0.2)
+    model = b.finalize()
+    actions = int(round(t_end / 0.05))
+    scene = Scene("oscillator", "", model, model.initial_position.copy(), np.zeros((2, 2)),
+                  np.zeros((actions, 2, 2)), 0.05)
+    r = ref.solve(scene)
+    t = 0.05 * np.arange(actions + 1)
+    u = r.x[:, 1, 0] - r.x[:, 0, 0] - 0.2
+    exact = np.array([_damped(ti, zeta, omega, u0) for ti in t])
+    return float(np.abs(u - exact).max() / u0)
+
+
+def _damped(t, zeta, omega, u0):
+    """u(t) of u'' + 2 zeta omega u' + omega^2 u = 0, u(0) = u0, u'(0) = 0."""
+    if zeta < 1.0:
+        g, wd = zeta * omega, omega * math.sqrt(1.0 - zeta * zeta)
+        return math.exp(-g * t) * u0 * (math.cos(wd * t) + g / wd * math.sin(wd * t))
+    if zeta == 1.0:
+        return u0 * (1.0 + omega * t) * math.exp(-omega * t)
+    s = omega * math.sqrt(zeta * zeta - 1.0)
+    l1, l2 = -zeta * omega + s, -zeta * omega - s
+    a = -l2 * u0 / (l1 - l2)
+    return a * math.exp(l1 * t) + (u0 - a) * math.exp(l2 * t)
+
+
+def bounce_check(kr: float = 0.8, h0: float = 1.0, bounces: int = 4) -> float:
+    """max relative error of the event-located reference's apex heights after each bounce of a
+    ball against k_r^(2n) h0. The apex of flight n is the height where v_y = 0:
+    y + v_y^2/(2 g) at any action boundary of that flight."""
+    g = 9.81
+    b = ModelBuilder(dim=2)
+    b.add_particle([0.0, h0], 1.0)
+    b.add_gravity([0.0, -g])
+    b.add_wall([0.0, 0.0], [0.0, 1.0], restitution=kr)
+    model = b.finalize()
+    t_end = 3.0  # 4 bounces of a 1 m drop end by 2.3 s
+    actions = int(round(t_end / 0.05))
+    scene = Scene("ball", "", model, model.initial_position.copy(), np.zeros((1, 2)),
+                  np.zeros((actions, 1, 2)), 0.05)
+    r = ref.solve(scene)
+    # energy per unit mass g y + v^2/2 = g * apex, constant between impacts
+    apex = r.x[:, 0, 1] + (r.v[:, 0, 1] ** 2 + r.v[:, 0, 0] ** 2) / (2.0 * g)
+    levels = []
+    for a in apex:
+        if not levels or abs(a - levels[-1]) > 1e-6:
+            levels.append(a)
+    levels = np.array(levels[1:bounces + 1])
+    expected = kr ** (2 * np.arange(1, len(levels) + 1)) * h0
+    return float(np.abs(levels / expected - 1.0).max())
+
+
+# --- plots and report --------------------------------------------------------------------------
+
+def plot_scene(scene: Scene, runs: list[Run], path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    ok = [r for r in runs if r.ok]
+    top = 10.0 ** math.ceil(math.log10(max([r.position_error for r in ok] + [1e-2]) * 10.0))
+    bottom = 10.0 ** math.floor(math.log10(max(min([r.position_error for r in ok] + [1.0]),
+                                               1e-16)))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.2), sharey=True)
+    panels = ((axes[0], "evals", "force evaluations"),
+              (axes[1], "seconds_per_sim_second", "wall time per simulated second (s)"))
+    for ax, key, label in panels:
+        for name in INTEGRATORS:
+            mine = [r for r in runs if r.integrator == name]
+            good = [r for r in mine if r.ok]
+            bad = [r for r in mine if not r.ok]
+            if good:
+                ax.loglog([getattr(r, key) for r in good], [r.position_error for r in good],
+                          marker=MARKERS[name], color=COLORS[name], label=name, ms=4, lw=1.2)
+            if bad:
+                ax.scatter([getattr(r, key) for r in bad], [top] * len(bad), marker="x",
+                           color=COLORS[name], s=30)
+        ax.axhline(top, color="0.6", lw=0.6, ls=":")
+        ax.scatter([], [], marker="x", color="0.4", s=30,
+                   label="failed (NaN / escape), drawn on the top line")
+        for target in TARGETS:
+            ax.axhline(target, color="0.85", lw=0.6, zorder=0)
+        ax.set_xlabel(label)
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.grid(True, which="major", color="0.92")
+        ax.set_ylim(bottom, top * 3.0)
+    front = pareto_front(runs)
+    if front:
+        axes[1].step([r.seconds_per_sim_second for r in front],
+                     [r.position_error for r in front], where="post", color="k", ls="--", lw=0.9,
+                     label="Pareto front")
+    axes[0].set_ylabel("final-time max position error (m)")
+    handles, labels = axes[1].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, loc="lower center", ncol=5, frameon=False)
+    fig.suptitle(f"{scene.name}: {scene.title}", fontsize=10)
+    fig.tight_layout(rect=(0.0, 0.08, 1.0, 1.0))
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _fmt(x: float, unit: str = "") -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    return f"{x:.2g}{unit}" if abs(x) < 1e-2 or abs(x) >= 1e3 else f"{x:.3g}{unit}"
+
+
+def _matrix(runs: list[Run], scene: Scene, integrators, value) -> list[str]:
+    rows = ["| substeps | h (s) | " + " | ".join(integrators) + " |",
+            "|---:|---:|" + "---:|" * len(integrators)]
+    by = {(r.integrator, r.substeps): r for r in runs}
+    for n in scene.substeps:
+        cells = []
+        for name in integrators:
+            r = by.get((name, n))
+            cells.append("" if r is None else (value(r) if r.ok else f"**{r.status}**"))
+        rows.append(f"| {n} | {scene.ctrl_dt / n:.3g} | " + " | ".join(cells) + " |")
+    return rows
+
+
+def machine_line() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    import numba
+
+    return (f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, numpy "
+            f"{np.__version__}, numba {numba.__version__}; "
+            f"{datetime.date.today().isoformat()}")
+
+
+# The envs' default: the cheapest run on env_default reaching RECOMMEND_TARGET, among the
+# integrators that substeps="auto" keeps stable on any stiffness (an env user may raise
+# spring_stiffness): euler and midpoint rest on drag alone and are left out.
+RECOMMEND_TARGET = 1e-3  # m, over 1 s: 1/50 of the envs' 5 cm reset noise, 1/100 of the
+#                          0.1 m success radius of ChainReach
+RECOMMEND_FROM = ("semi_implicit_euler", "verlet", "rk4", "implicit_euler")
+
+
+# wall times within this factor of the fastest count as equal (repeated runs on the shared
+# machine vary by ~5 %); the tie goes to the smaller error
+TIME_TIE = 1.10
+
+
+def recommend(runs: list[Run]) -> Run | None:
+    """The fastest candidate run meeting RECOMMEND_TARGET; near-ties (TIME_TIE) go to the one
+    with the smaller error."""
+    fastest = cheapest([r for r in runs if r.integrator in RECOMMEND_FROM], RECOMMEND_TARGET)
+    if fastest is None:
+        return None
+    ties = [r for r in runs if r.ok and r.integrator in RECOMMEND_FROM
+            and r.position_error <= RECOMMEND_TARGET
+            and r.seconds_per_sim_second <= TIME_TIE * fastest.seconds_per_sim_second]
+    return min(ties, key=lambda r: r.position_error)
+
+
+def recommendation(scenes, runs_by_scene) -> list[str]:
+    """The envs' default integrator and substeps, chosen on ``env_free`` (the envs' dynamics
+    without walls: the part the integrator decides), with what it gives on ``env_default``."""
+    if "env_free" not in runs_by_scene:
+        return []
+    runs = runs_by_scene["env_free"]
+    best = recommend(runs)
+    lines = ["## Recommended default for the chain envs", ""]
+    if best is None:
+        return lines + [f"No run of {RECOMMEND_FROM} reached {RECOMMEND_TARGET:g} m on "
+                        "`env_free`.", ""]
+    lines += [
+        f"Rule: on `env_free` (the envs' default chain with random actions, without walls), the "
+        f"fastest run (runs within {TIME_TIE - 1:.0%} of the fastest wall time count as tied, "
+        "the tie going to the smaller error: repeated timings on the shared machine vary by "
+        f"~5 %) with a final-time position error <= {RECOMMEND_TARGET:g} m after 1 s (a "
+        "fiftieth of the envs' 5 cm reset noise, a hundredth of ChainReach's 0.1 m success "
+        "radius), among the integrators that `substeps=\"auto\"` keeps stable at any stiffness "
+        f"({', '.join(RECOMMEND_FROM)}; euler and midpoint need drag to be stable at all). The "
+        "walls are left out of the rule because no integrator changes their error: a wall is "
+        "found at the end of a substep, so every method is first order on `env_default` "
+        "(its table below).", "",
+        f"**Recommended: `integrator=\"{best.integrator}\"`, `substeps={best.substeps}`** "
+        f"(h = {best.h:.3g} s): position error {_fmt(best.position_error)} m, energy error "
+        f"{_fmt(best.energy_error)}, {best.evals} force evaluations, "
+        f"{_fmt(best.seconds_per_sim_second * 1e3)} ms per simulated second.", "",
+        "Each candidate at its cheapest run meeting the target on `env_free`, and the same "
+        "integrator and substeps on `env_default` (with its 4 wall impacts):", "",
+        "| integrator | substeps | `env_free` error (m) | energy error | ms per simulated s | "
+        "`env_default` error (m) |", "|---|---:|---:|---:|---:|---:|"]
+    walls = {(r.integrator, r.substeps): r for r in runs_by_scene.get("env_default", [])}
+    for name in RECOMMEND_FROM:
+        r = cheapest([r for r in runs if r.integrator == name], RECOMMEND_TARGET)
+        if r is None:
+            lines.append(f"| {name} | none on the grid | | | | |")
+            continue
+        w = walls.get((name, r.substeps))
+        werr = "-" if w is None else (_fmt(w.position_error) if w.ok else w.status)
+        lines.append(f"| {name} | {r.substeps} | {_fmt(r.position_error)} | "
+                     f"{_fmt(r.energy_error)} | {_fmt(r.seconds_per_sim_second * 1e3)} | "
+                     f"{werr} |")
+    lines.append("")
+    return lines
+
+
+def _lookup(runs_by_scene, scene, integrator, substeps):
+    for r in runs_by_scene.get(scene, []):
+        if r.integrator == integrator and r.substeps == substeps:
+            return r
+    return None
+
+
+def notes(runs_by_scene) -> list[str]:
+    """What the tables say about each method, with the figures quoted from them."""
+    lines = ["## Reading the results", ""]
+    r1 = _lookup(runs_by_scene, "env_free", "implicit_euler", 1)
+    r8 = _lookup(runs_by_scene, "env_free", "rk4", 1)
+    if r1 is not None and r1.ok:
+        extra = (f" (rk4 at 1 substep: {_fmt(r8.position_error)} m)"
+                 if r8 is not None and r8.ok else "")
+        implicit = (f" On `env_free` at 1 substep of 50 ms its error is "
+                    f"{_fmt(r1.position_error)} m{extra}.")
+    else:
+        implicit = ""
+    lines += [
+        "* **Walls decide the envs' accuracy, not the integrator.** A wall is found at the end "
+        "of the substep in which it was crossed and the particle is put back on the plane, "
+        "an O(v h) position error per impact for every method (the impact speed itself is "
+        "taken at the wall, `kernels.collide_substep`). On `bounce` and `env_default` all "
+        "methods converge at first order, with scatter: which substep holds an impact shifts "
+        "with h. There the energy error at an action boundary also jumps by the impact's loss "
+        "(1 - k_r^2) m v_N^2 / 2 whenever the simulated impact falls on the other side of the "
+        "boundary than the reference's; read it there as a failure indicator only.",
+        "* **Velocity Verlet** evaluates velocity-dependent forces (spring damping, drag) at the "
+        "Euler-predicted end velocity v + h a: order 2 with damping (the `damped_*` rows), where "
+        "the half-step velocity v + h/2 a measured order 1. The price is a real-axis stability "
+        "limit h c <= 1 (2 at the half step, 2 for semi-implicit Euler), which "
+        "`substeps=\"auto\"` accounts for: on `damped_10` verlet needs about twice the "
+        "substeps of semi-implicit Euler.",
+        "* **Implicit Euler** is stable at every step but damps numerically: an undamped mode "
+        "keeps 1/sqrt(1 + (h omega)^2) of its amplitude per substep, so slow swings lose "
+        "energy at first order in h and stiff modes vanish within a substep. It is the only "
+        "method that runs `swing_stiff` at a few substeps, but its error there is large; "
+        "it pays where the stiff modes are not the point and a large step is."
+        + implicit,
+        "* **Explicit Euler and midpoint** have no stable step on an undamped spring: on the "
+        "undamped scenes auto refuses them and they fail or drift at small counts. With drag "
+        "(the env scenes) they are stable at small enough steps, and midpoint is then on the "
+        "Pareto front (next table).",
+        "* **`substeps=\"auto\"` buys stability, not accuracy**: compare its counts (the "
+        "auto table) with the error tables.",
+        "",
+        "Points each integrator has on each scene's Pareto front (wall time against error):",
+        "",
+        "| scene | " + " | ".join(INTEGRATORS) + " |",
+        "|---|" + "---:|" * len(INTEGRATORS),
+    ]
+    for scene, runs in runs_by_scene.items():
+        front = pareto_front(runs)
+        lines.append(f"| `{scene}` | " + " | ".join(
+            str(sum(r.integrator == name for r in front)) for name in INTEGRATORS) + " |")
+    lines.append("")
+    return lines
+
+
+def write_report(path: str, figdir: str, scenes, runs_by_scene, checks, floors, command,
+                 integrators, elapsed) -> str:
+    rel = os.path.relpath(figdir, os.path.dirname(path) or ".")
+    lines = [
+        "# Accuracy: speed against error of every integrator",
+        "",
+        f"Produced by `{command}` ({elapsed / 60:.1f} min on {machine_line()}). "
+        "Wall times are from a shared 2-core machine: read them as ratios.",
+        "",
+        "What each integrator and substep count costs (force evaluations, wall time) and what it "
+        "buys (position and energy error against a reference), on the scenes of "
+        "`particle_gym/bench/scenes.py`, in the manner of SciML's DiffEqDevTools work-precision "
+        "diagrams. Method: `particle_gym/bench/accuracy.py` (docstring). Every run goes through "
+        "`ParticleSystem.step(ctrl_dt / substeps, substeps)` once per action (ctrl_dt = 0.05 s) "
+        "with the action's control force, exactly as the envs step.",
+        "",
+        "## References and their checks",
+        "",
+        "`scipy.integrate.solve_ivp(method=\"DOP853\", rtol=atol=1e-12)` on dy/dt = [v, f/m], "
+        "restarted at every action boundary; walls as events, the response V' = V_T - k_r V_N "
+        "applied at the located impact (`particle_gym/bench/reference.py`).",
+        "",
+        "| check | result |",
+        "|---|---|",
+    ]
+    for name, value in checks or [("closed-form checks", "skipped (--quick)")]:
+        lines.append(f"| {name} | {value} |")
+    lines += ["", "| scene | what | duration | impacts | reference 1e-12 vs 1e-13 (m) |",
+              "|---|---|---:|---:|---:|"]
+    for s in scenes:
+        lines.append(f"| `{s.name}` | {s.title} | {s.duration:g} s | {floors[s.name][1]} | "
+                     f"{floors[s.name][0]:.1e} |")
+    lines += ["", "The integrators resolve a wall at the end of the substep in which it was "
+              "crossed (`kernels.collide_substep`), so on `bounce` and `env_default` every method "
+              "converges to the event-located reference at first order at best.", ""]
+
+    # orders
+    lines += ["## Fitted convergence orders", "",
+              "Slope of log(position error) against log(h), over the runs with an error between "
+              "100x the reference's own (1e-12 vs 1e-13) difference and 1e-2 m; `-` where fewer "
+              "than 3 runs qualify (n = runs used).", "",
+              "| scene | " + " | ".join(integrators) + " |", "|---|" + "---:|" * len(integrators)]
+    for s in scenes:
+        cells = []
+        for name in integrators:
+            order, k = fitted_order([r for r in runs_by_scene[s.name] if r.integrator == name],
+                                    floors[s.name][0])
+            cells.append("-" if order is None else f"{order:.2f} (n={k})")
+        lines.append(f"| `{s.name}` | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("Nominal orders: " + ", ".join(
+        f"{n} {INTEGRATORS[n].order}" for n in integrators) + ".")
+    lines.append("")
+
+    # cheapest
+    lines += ["## Cheapest integrator for an error target", "",
+              "The fastest run (wall time per simulated second) whose final-time position error "
+              "is at most the target, over all integrators and substep counts of the grid.", "",
+              "| scene | " + " | ".join(f"<= {t:g} m" for t in TARGETS) + " |",
+              "|---|" + "---|" * len(TARGETS)]
+    for s in scenes:
+        cells = []
+        for t in TARGETS:
+            r = cheapest(runs_by_scene[s.name], t)
+            cells.append("none on the grid" if r is None else
+                         f"{r.integrator} x{r.substeps} ({_fmt(r.seconds_per_sim_second * 1e3)}"
+                         f" ms/s, {r.evals} evals, err {_fmt(r.position_error)})")
+        lines.append(f"| `{s.name}` | " + " | ".join(cells) + " |")
+    lines.append("")
+
+    # recommendation for the envs
+    lines += recommendation(scenes, runs_by_scene)
+
+    lines += notes(runs_by_scene)
+
+    # auto substeps per scene
+    lines += ["## `substeps=\"auto\"` on these scenes", "",
+              "`particle_gym.physics.substeps.auto_substeps(model, integrator, ctrl_dt)`: the "
+              "fewest substeps that keep the integrator stable (safety 0.5) by the Gershgorin "
+              "bound on the stiffest frequency; the error it gives is read from the tables below.",
+              "", "| scene | " + " | ".join(integrators) + " |",
+              "|---|" + "---:|" * len(integrators)]
+    for s in scenes:
+        cells = []
+        for name in integrators:
+            try:
+                cells.append(str(auto_substeps(s.model, name, s.ctrl_dt)))
+            except ValueError:
+                cells.append("refused")
+        lines.append(f"| `{s.name}` | " + " | ".join(cells) + " |")
+    lines.append("")
+
+    # per scene
+    for s in scenes:
+        runs = runs_by_scene[s.name]
+        lines += [f"## Scene `{s.name}`", "", s.title + ".", "",
+                  f"![{s.name}]({rel}/{s.name}.png)", ""]
+        front = pareto_front(runs)
+        lines.append("Pareto front (wall time, error): " + ", ".join(
+            f"{r.integrator} x{r.substeps} ({_fmt(r.seconds_per_sim_second * 1e3)} ms/s, "
+            f"{_fmt(r.position_error)} m)" for r in front) + ".")
+        lines += ["", "Final-time max position error (m):", ""]
+        lines += _matrix(runs, s, integrators, lambda r: _fmt(r.position_error))
+        lines += ["", "Max energy error |E - E_ref| / E_scale over the action boundaries "
+                  f"(E_scale = {floors[s.name][2]:.3g} J, the largest kinetic energy of the "
+                  "reference):", ""]
+        lines += _matrix(runs, s, integrators, lambda r: _fmt(r.energy_error))
+        lines += ["", "Wall time per simulated second (ms), min of the timed runs:", ""]
+        lines += _matrix(runs, s, integrators, lambda r: _fmt(r.seconds_per_sim_second * 1e3))
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def run(scene_names=None, integrators=None, quick=False, repeats=5, out="docs",
+        command="python -m particle_gym.bench accuracy", log=print) -> dict:
+    """Measure, write ``out``/accuracy.md, ``out``/accuracy/*.png and results.csv.
+
+    Returns {"runs": {scene: [Run]}, "report": path}.
+    """
+    started = time.perf_counter()
+    integrators = list(integrators or INTEGRATORS)
+    scenes = all_scenes(quick)
+    if scene_names:
+        unknown = set(scene_names) - {s.name for s in scenes}
+        if unknown:
+            raise ValueError(f"unknown scene(s) {sorted(unknown)}; valid: "
+                             f"{[s.name for s in scenes]}")
+        scenes = [s for s in scenes if s.name in scene_names]
+    figdir = os.path.join(out, "accuracy")
+    os.makedirs(figdir, exist_ok=True)
+
+    checks = []
+    if not quick:
+        for zeta in (0.1, 1.0, 10.0):
+            err = oscillator_check(zeta)
+            checks.append((f"DOP853 vs closed form, damped two-particle spring, zeta = {zeta:g}",
+                           f"max error {err:.1e} of the initial stretch"))
+            log(f"reference check: oscillator zeta={zeta}: {err:.2e}")
+        err = bounce_check()
+        checks.append(("event-located DOP853 vs k_r^(2n) h0, ball dropped from 1 m, 4 bounces",
+                       f"max relative apex error {err:.1e}"))
+        log(f"reference check: bounce heights: {err:.2e}")
+
+    runs_by_scene, floors = {}, {}
+    for s in scenes:
+        t0 = time.perf_counter()
+        reference = ref.solve(s, 1e-12)
+        finer = ref.solve(s, 1e-13)
+        floor = float(np.abs(reference.x[-1] - finer.x[-1]).max())
+        floors[s.name] = (floor, reference.impacts, max(s.kinetic(v) for v in reference.v))
+        energy_scale = max(s.kinetic(v) for v in reference.v)
+        log(f"{s.name}: reference in {time.perf_counter() - t0:.1f} s, {reference.impacts} "
+            f"impacts, 1e-12 vs 1e-13 differ by {floor:.1e} m, energy scale {energy_scale:.3g} J")
+        runs = []
+        for name in integrators:
+            system = ParticleSystem(s.model, 1, name)
+            for n in s.substeps:
+                r = measure(s, name, n, reference, energy_scale, repeats, system)
+                runs.append(r)
+                log(f"  {name:20s} x{n:<5d} err {r.position_error:9.2e} m  energy "
+                    f"{r.energy_error:9.2e}  {r.seconds_per_sim_second * 1e3:9.3f} ms/s  "
+                    f"{r.status}")
+        runs_by_scene[s.name] = runs
+        plot_scene(s, runs, os.path.join(figdir, f"{s.name}.png"))
+
+    with open(os.path.join(figdir, "results.csv"), "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(asdict(next(iter(runs_by_scene.values()))[0])))
+        writer.writeheader()
+        for runs in runs_by_scene.values():
+            for r in runs:
+                writer.writerow(asdict(r))
+    elapsed = time.perf_counter() - started
+    report = write_report(os.path.join(out, "accuracy.md"), figdir, scenes, runs_by_scene,
+                          checks, floors, command, integrators, elapsed)
+    path = os.path.join(out, "accuracy.md")
+    with open(path, "w") as f:
+        f.write(report)
+    log(f"wrote {path} and {figdir}/ in {elapsed:.0f} s")
+    return {"runs": runs_by_scene, "report": path}
+
+
+__all__ = ["Run", "bounce", "cheapest", "fitted_order", "pareto_front", "run", "swing"]
