@@ -723,7 +723,6 @@ def test_8_kinetic_energy_after_an_impact(integrator):
 
 # --- 9. through the env -------------------------------------------------------------------------
 
-@pytest.mark.xfail(strict=False, reason="env integration pending")
 @pytest.mark.parametrize("integrator", ALL)
 def test_9_every_integrator_through_the_env_on_the_stiff_scene(integrator):
     import gymnasium as gym
