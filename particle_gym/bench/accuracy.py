@@ -344,6 +344,7 @@ def recommendation(scenes, runs_by_scene) -> list[str]:
         "| integrator | substeps | `env_free` error (m) | energy error | ms per simulated s | "
         "`env_default` error (m) |", "|---|---:|---:|---:|---:|---:|"]
     walls = {(r.integrator, r.substeps): r for r in runs_by_scene.get("env_default", [])}
+    free = {(r.integrator, r.substeps): r for r in runs}
     for name in RECOMMEND_FROM:
         r = cheapest([r for r in runs if r.integrator == name], RECOMMEND_TARGET)
         if r is None:
@@ -354,6 +355,18 @@ def recommendation(scenes, runs_by_scene) -> list[str]:
         lines.append(f"| {name} | {r.substeps} | {_fmt(r.position_error)} | "
                      f"{_fmt(r.energy_error)} | {_fmt(r.seconds_per_sim_second * 1e3)} | "
                      f"{werr} |")
+    # the envs' current default, for comparison
+    from particle_gym.envs.batch import ChainParams
+
+    default = ChainParams()
+    key = (default.integrator, default.substeps)
+    now, now_walls = free.get(key), walls.get(key)
+    if now is not None and now.ok:
+        wall_error = _fmt(now_walls.position_error) if now_walls and now_walls.ok else "-"
+        lines += ["", f"For comparison, the envs' current default `integrator=\"{key[0]}\"`, "
+                  f"`substeps={key[1]}`: `env_free` error {_fmt(now.position_error)} m, "
+                  f"{_fmt(now.seconds_per_sim_second * 1e3)} ms per simulated second; "
+                  f"`env_default` error {wall_error} m."]
     lines.append("")
     return lines
 
@@ -397,7 +410,11 @@ def notes(runs_by_scene) -> list[str]:
         "energy at first order in h and stiff modes vanish within a substep. It is the only "
         "method that runs `swing_stiff` at a few substeps, but its error there is large; "
         "it pays where the stiff modes are not the point and a large step is."
-        + implicit,
+        + implicit + " Walls are resolved after its solve, so a wall that stops one particle "
+        "compresses its stiff spring by v h per substep, storing (h omega)^2 times the impact's "
+        "kinetic energy: `substeps=\"auto\"` therefore keeps h omega_max <= 10 for it "
+        "(`physics/substeps.py`; on the env's stiff scene, ks = 1e5, 1 / 2 / 4 substeps per "
+        "action gave 36 / 2 / 0 diverged steps in 1e4 random ones).",
         "* **Explicit Euler and midpoint** have no stable step on an undamped spring: on the "
         "undamped scenes auto refuses them and they fail or drift at small counts. With drag "
         "(the env scenes) they are stable at small enough steps, and midpoint is then on the "

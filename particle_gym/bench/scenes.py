@@ -204,4 +204,9 @@ def all_scenes(quick: bool = False) -> list[Scene]:
     ]
     for s in scenes:
         s.substeps = sqrt2_grid(1, 4096 if s.name == "swing_stiff" else 2048)
+        if s.name.startswith("env_"):
+            from particle_gym.envs.batch import ChainParams
+
+            # the envs' current default substeps too, for comparison
+            s.substeps = sorted(set(s.substeps) | {ChainParams().substeps})
     return scenes
