@@ -471,11 +471,16 @@ def test_6_dissipative_energy_loss_matches_its_closed_form(integrator):
     # RK4: |R(iz)|^2 = 1 - z^6/72 + z^8/576; backward Euler: 1/(1 + z^2), per step
     z = Z6
     factor = (1.0 - z ** 6 / 72.0 + z ** 8 / 576.0) if integrator == "rk4" else 1.0 / (1.0 + z * z)
-    e = energy_history(integrator)
+    e = energy_history(integrator)  # every 10 steps
     loss = 1.0 - e[-1] / e[0]
-    expected = 1.0 - factor ** STEPS6
-    print(f"{integrator}: energy lost over {STEPS6} steps at h omega = {z}: {loss:.6e}")
-    assert loss == pytest.approx(expected, rel=1e-6)
+    print(f"{integrator}: energy lost over {STEPS6} steps at h omega = {z}: {loss:.6e} "
+          f"(closed form {1.0 - factor ** STEPS6:.6e})")
+    # the whole history, wherever the energy left is above 1e-8 E0 (implicit Euler has lost
+    # all but e^-995 of it by the end)
+    expected = factor ** (10.0 * np.arange(len(e)))
+    keep = expected > 1e-8
+    assert keep.sum() > 100
+    np.testing.assert_allclose(e[keep] / e[0], expected[keep], rtol=1e-6)
 
 
 def test_6_nonlinear_chain_energy_error_does_not_drift():
