@@ -45,11 +45,17 @@ NUM_SCRATCH_SLOTS = 10
 _IMP_RHS, _IMP_G, _IMP_D, _IMP_O = 1, 2, 3, 6
 _IMP_BAND = NUM_SCRATCH_SLOTS
 
+# The innermost kernels (forces, gather, walls, axpy) take no reference counts (``_nrt=False``):
+# they allocate nothing and only read and write the arrays they are handed, and numba's atomic
+# reference counting of every array unpacked from ``params`` or passed into them cost more than
+# the arithmetic (measured 2.7x on a 4-particle RK4 step, bitwise identical results; see
+# docs/benchmarks.md, "Where the time goes"). A function marked so must not allocate arrays.
+
 # Below this spring length (m) the spring direction is undefined and the spring adds no force.
 SPRING_MIN_LENGTH = 1e-12
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def accumulate_forces(x, v, t, ctrl, params, f):
     """Clear ``f`` (n, d) and add every force object's contribution at state (x, v, t).
 
@@ -107,7 +113,7 @@ def accumulate_forces(x, v, t, ctrl, params, f):
                 f[i, k] += wind_base[w, k] + wind_amp[w, k] * s_t
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def accelerations(x, v, t, ctrl, params, f, a):
     """Derivative evaluation for one system: fill ``f`` (forces, N) and ``a = f/m`` (m/s^2)."""
     accumulate_forces(x, v, t, ctrl, params, f)
@@ -156,7 +162,7 @@ MAX_COLLISION_PASSES = 64
 PENETRATION_TOLERANCE = 1e-12  # m; a projection leaves a round-off depth of ~1e-16 |x|
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def collide_substep(x, v, v_start, h, walls):
     """Collisions at the end of a substep of ``h`` seconds: ``collide`` with the impact speed
     taken at the wall, a resting-contact rule, and repeated position passes until no particle
@@ -464,7 +470,7 @@ def implicit_euler_substep(x, v, t, ctrl, h, params, scratch, band):
             x[i, k] += h * v[i, k]
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _axpy(out, base, h, rate):
     """out = base + h * rate, elementwise over (n, d)."""
     n, d = out.shape
