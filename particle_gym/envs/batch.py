@@ -54,7 +54,7 @@ class ChainParams:
     restitution: float = 0.8
     box_size: float | tuple = 2.0
     ctrl_dt: float = 0.05
-    substeps: int | str = 5
+    substeps: int | str = 3
     integrator: str = "rk4"
     max_force: float = 1.5
     actuated: str = "all"

@@ -167,7 +167,7 @@ class ChainReachEnv(ChainEnv):
     | restitution       | float       | 0.8          | -      | coefficient of restitution k_r of the walls, [0, 1]  |
     | box_size          | float/tuple | 2.0          | m      | box extent per axis (w, h) or (w, h, D); a float: a square/cube |
     | ctrl_dt           | float       | 0.05         | s      | simulated time per step (action)                     |
-    | substeps          | int or str  | 5            | -      | integrator substeps per step, or "auto"              |
+    | substeps          | int or str  | 3            | -      | integrator substeps per step, or "auto"              |
     | integrator        | str         | "rk4"        | -      | "euler", "semi_implicit_euler", "midpoint", "rk4", "verlet", "implicit_euler" |
     | max_force         | float       | 1.5          | N      | force on an actuated particle at action 1            |
     | actuated          | str         | "all"        | -      | "all" particles, or "head" (particle 0 only)         |
@@ -176,14 +176,16 @@ class ChainReachEnv(ChainEnv):
     | ctrl_cost_weight  | float       | 0.05         | -      | weight of the control cost                           |
     | render_mode       | str or None | None         | -      | None, "rgb_array" or "human"                         |
 
-    The defaults: a 0.6 m chain of four 0.1 kg particles, all actuated with up to 3 N (three times a
-    particle's 0.98 N weight, so the agent can lift the chain but not fling it across the box in one
-    step), in a 2 m x 2 m box. The springs' fastest mode has omega <= sqrt(4 k_s/m) = 63 rad/s, so
-    ``substeps="auto"`` takes the fewest substeps that keep the integrator stable on the scene (a
-    Gershgorin bound on the spring graph's stiffest frequency and damping; see
-    ``particle_gym.physics.substeps``); the value in use is ``env.unwrapped.batch.substeps`` and
-    ``info["substeps"]`` at reset. RK4 at h = ctrl_dt/substeps = 0.01 s runs at h omega = 0.63, far inside its 2.83 stability limit
-    and accurate to about 1e-4 m per episode (see ``docs/accuracy.md``).
+    The defaults: a 0.6 m chain of four 0.1 kg particles, all actuated with up to 1.5 N (1.5 times a
+    particle's 0.98 N weight: the agent can lift the chain, but a random policy does not reach the
+    target by chance), in a 2 m x 2 m box. The springs' fastest mode has
+    omega <= sqrt(4 k_s/m) = 63 rad/s, so RK4 at h = ctrl_dt/substeps = 0.0167 s runs at
+    h omega = 1.05, inside its 2.83 stability limit; the work-precision report
+    (``docs/accuracy.md``) picks rk4 x 3 as the cheapest setting with a position error below 1e-3 m
+    after 1 s of free motion. ``substeps="auto"`` takes the fewest substeps that keep the
+    integrator stable on the scene (a Gershgorin bound on the spring graph's stiffest frequency and
+    damping; ``particle_gym.physics.substeps``); the value in use is ``env.unwrapped.batch.substeps``
+    and ``info["substeps"]`` at reset.
 
     ## Version History
 
@@ -262,7 +264,7 @@ class ChainBounceEnv(ChainEnv):
     | restitution       | float       | 0.85         | -      | coefficient of restitution k_r of the walls, [0, 1]  |
     | box_size          | float/tuple | 2.0          | m      | box extent per axis, or one float for all axes       |
     | ctrl_dt           | float       | 0.05         | s      | simulated time per step                              |
-    | substeps          | int or str  | 5            | -      | integrator substeps per step, or "auto"              |
+    | substeps          | int or str  | 3            | -      | integrator substeps per step, or "auto"              |
     | integrator        | str         | "rk4"        | -      | as for ChainReach                                    |
     | max_force         | float       | 0.5          | N      | force on an actuated particle at action 1            |
     | actuated          | str         | "all"        | -      | "all" or "head"                                      |
