@@ -19,6 +19,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+from bits import same_bits
 from gymnasium.utils.env_checker import check_env as gymnasium_check_env
 from scipy.integrate import solve_ivp
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
@@ -30,15 +31,6 @@ REACH = "particle_gym/ChainReach-v0"
 
 
 # --- helpers -----------------------------------------------------------------------------------
-
-def same_bits(a, b) -> bool:
-    """True if ``a`` and ``b`` have the same shape, the same dtype kind and the same bytes."""
-    a, b = np.asarray(a), np.asarray(b)
-    if a.shape != b.shape or a.dtype.kind != b.dtype.kind:
-        return False
-    if a.dtype.kind == "f":
-        a, b = a.astype(np.float64), b.astype(np.float64)
-    return a.tobytes() == b.tobytes()
 
 
 def assert_same_info(info_a: dict, info_b: dict) -> None:

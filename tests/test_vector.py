@@ -18,6 +18,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+from bits import same_bits
 from gymnasium.envs.registration import load_env_creator
 from gymnasium.vector import AutoresetMode
 
@@ -29,15 +30,6 @@ MODES = [AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP]
 
 
 # --- helpers -----------------------------------------------------------------------------------
-
-def same_bits(a, b) -> bool:
-    """Same shape, same dtype kind and the same bytes (floats compared as float64)."""
-    a, b = np.asarray(a), np.asarray(b)
-    if a.shape != b.shape or a.dtype.kind != b.dtype.kind:
-        return False
-    if a.dtype.kind == "f":
-        a, b = a.astype(np.float64), b.astype(np.float64)
-    return a.tobytes() == b.tobytes()
 
 
 def assert_vector_info_carries(vec_info: dict, env_index: int, single_info: dict,
