@@ -11,13 +11,15 @@ ENVS = {
         entry_point="particle_gym.envs.chain:ChainReachEnv",
         vector_entry_point="particle_gym.envs.vector:ChainReachVectorEnv",
         max_episode_steps=200,
-        reward_threshold=None,
+        # trained PPO seeds reached -10.7 .. -19.3 (success 99-100 %), random -250
+        reward_threshold=-20.0,
     ),
     "particle_gym/ChainBounce-v0": dict(
         entry_point="particle_gym.envs.chain:ChainBounceEnv",
         vector_entry_point="particle_gym.envs.vector:ChainBounceVectorEnv",
         max_episode_steps=200,
-        reward_threshold=None,
+        # trained PPO seeds reached 160 .. 168 (success 100 %), random -2
+        reward_threshold=150.0,
     ),
 }
 
