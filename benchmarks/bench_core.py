@@ -427,8 +427,8 @@ def main(argv=None) -> int:
     print()
     rows = check_agreement(model, 1, args.check_substeps, args.tolerance)
     rows += check_agreement(model, 16, args.check_substeps, args.tolerance)
-    print_table(["integrator", "num_envs", "substeps", "max|dx| m", "max|dv| m/s", "bitwise",
-                 "contacts compiled / numpy", f"<= {args.tolerance:g}"], rows)
+    print_table(["integrator", "num_envs", "substeps", "max abs dx (m)", "max abs dv (m/s)",
+                 "bitwise", "contacts compiled / numpy", f"<= {args.tolerance:g}"], rows)
     agree = all(r[-1] == "ok" for r in rows)
     print()
     if not agree:
