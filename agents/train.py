@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import difflib
-import os
 import sys
 import time
 from pathlib import Path
@@ -412,5 +411,4 @@ def main(argv: list[str] | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("KMP_WARNINGS", "0")
     main()
