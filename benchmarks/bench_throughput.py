@@ -8,7 +8,8 @@ Side by side in one run (issue 4's Speed section):
   wrappers (TimeLimit, OrderEnforcing, PassiveEnvChecker), at the default settings and at the
   heavy setting ``n_particles=10, integrator="rk4", substeps=10``;
 * ours through ``gym.make_vec`` (the native vector env) at num_envs 1, 16, 256, 1024, same two
-  settings;
+  settings, and again with the batch threads off at the sizes where ``parallel="auto"`` turns
+  them on (``--no-serial-vector`` skips these rows);
 * Gymnasium's MuJoCo ``Swimmer-v5`` through ``gym.make`` and through
   ``gym.vector.SyncVectorEnv`` of ``--swimmer-vec`` (16) copies, and ``CartPole-v1`` through
   ``gym.make`` and its native ``CartPoleVectorEnv`` (``gym.make_vec``), when installed.
@@ -122,6 +123,9 @@ def main(argv=None) -> int:
                     help="copies of Swimmer-v5 in SyncVectorEnv")
     ap.add_argument("--cartpole-vec", type=int, nargs="+", default=[16, 1024],
                     help="num_envs of CartPole's native vector env")
+    ap.add_argument("--serial-vector", action=argparse.BooleanOptionalAction, default=True,
+                    help="also time our vector env at num_envs >= PARALLEL_MIN_ENVS with the batch "
+                         "threads off, to see what parallel=auto gains or loses (default: on)")
     args = ap.parse_args(argv)
     if args.quick:
         args.target_s, args.repeats, args.sizes = 0.1, 3, [1, 1024]
@@ -159,6 +163,24 @@ def main(argv=None) -> int:
             add(short, setting, "gym.make_vec (native)", n,
                 bench_vector(lambda kw=kwargs, n=n: gym.make_vec(env_id, num_envs=n, **kw), n,
                              args, rng))
+    if args.serial_vector:
+        # the same vector env with the batch threads off: PARALLEL_MIN_ENVS, which the batch reads
+        # when it is built, raised in this process only (a measurement aid, not an API)
+        import particle_gym.envs.batch as batch_module
+
+        saved = batch_module.PARALLEL_MIN_ENVS
+        batch_module.PARALLEL_MIN_ENVS = 1 << 62
+        try:
+            for setting, kwargs in (("default", {}), ("heavy", HEAVY)):
+                for n in [n for n in args.sizes if n >= saved]:
+                    def make(kw=kwargs, n=n):
+                        envs = gym.make_vec(env_id, num_envs=n, **kw)
+                        if getattr(envs.unwrapped.batch, "_parallel", True):
+                            raise RuntimeError("--serial-vector could not switch the threads off")
+                        return envs
+                    add(short, setting, "gym.make_vec, serial", n, bench_vector(make, n, args, rng))
+        finally:
+            batch_module.PARALLEL_MIN_ENVS = saved
     if have_mujoco:
         m = args.swimmer_vec
         add("Swimmer-v5", "-", "SyncVectorEnv", m, bench_vector(
