@@ -1,8 +1,9 @@
 """Shared helpers of the benchmark scripts: timing, machine description, table printing.
 
 Timing protocol (every script): a warm-up call, a calibration that picks how many iterations
-fill ``target_s`` seconds, then ``repeats`` timed runs of that many iterations; a rate is
-reported as the **best** (fastest) run, with the median next to it. The best run is the one
+fill ``target_s`` seconds, then ``repeats`` timed runs of that many iterations (interleaved
+round by round across the cases of ``bench_throughput.py``); a rate is reported as the **best**
+(fastest) run, with the median next to it. The best run is the one
 least disturbed by other processes, which matters on the shared 2-core machine these were written
 on; the median shows how noisy the machine was.
 """
@@ -33,6 +34,33 @@ class Rate:
     repeats: int
 
 
+def calibrate(run: Callable[[int], float], target_s: float,
+              setup: Callable[[], None] | None = None) -> int:
+    """Warm up ``run`` (one iteration), then the iteration count that fills ~``target_s``."""
+    if setup is not None:
+        setup()
+    run(1)  # warm-up (compilation, caches)
+    k = 1
+    while True:  # grow k until one run takes >= 1/10 of the target
+        if setup is not None:
+            setup()
+        elapsed = run(k)
+        if elapsed >= 0.1 * target_s or k >= 1 << 24:
+            break
+        k *= 4 if elapsed < 0.01 * target_s else 2
+    return max(1, int(k * target_s / max(elapsed, 1e-9)))
+
+
+def time_once(run: Callable[[int], float], k: int,
+              setup: Callable[[], None] | None = None) -> tuple[float, float]:
+    """(iterations per wall-clock second, iterations per CPU second) of one ``run(k)``."""
+    if setup is not None:
+        setup()
+    cpu0 = time.process_time()
+    wall = run(k)
+    return k / wall, k / max(time.process_time() - cpu0, 1e-9)
+
+
 def measure(run: Callable[[int], float], target_s: float = 0.3, repeats: int = 5,
             setup: Callable[[], None] | None = None) -> Rate:
     """Rate (iterations/s) of ``run(k)``, which performs k iterations and returns its seconds.
@@ -40,26 +68,27 @@ def measure(run: Callable[[int], float], target_s: float = 0.3, repeats: int = 5
     ``setup()`` (untimed) runs before every call of ``run``, e.g. to restore an initial state so
     that every repeat times the same trajectory.
     """
-    if setup is not None:
-        setup()
-    run(1)  # warm-up (compilation, caches)
-    k = 1
-    while True:  # calibrate: grow k until one run takes >= 1/10 of the target
-        if setup is not None:
-            setup()
-        elapsed = run(k)
-        if elapsed >= 0.1 * target_s or k >= 1 << 24:
-            break
-        k *= 4 if elapsed < 0.01 * target_s else 2
-    k = max(1, int(k * target_s / max(elapsed, 1e-9)))
-    rates, cpu_rates = [], []
+    k = calibrate(run, target_s, setup)
+    samples = [time_once(run, k, setup) for _ in range(repeats)]
+    return _rate(samples, k)
+
+
+def measure_interleaved(runs: list[Callable[[int], float]], target_s: float = 0.3,
+                        repeats: int = 5) -> list[Rate]:
+    """:func:`measure` for several ``runs`` at once, in rounds: every round times each run once,
+    so a slow spell of the machine touches all of them rather than one (ratios between them
+    are what the benchmarks report)."""
+    ks = [calibrate(run, target_s) for run in runs]
+    samples: list[list[tuple[float, float]]] = [[] for _ in runs]
     for _ in range(repeats):
-        if setup is not None:
-            setup()
-        cpu0 = time.process_time()
-        rates.append(k / run(k))
-        cpu_rates.append(k / max(time.process_time() - cpu0, 1e-9))
-    return Rate(max(rates), statistics.median(rates), max(cpu_rates), k, repeats)
+        for i, run in enumerate(runs):
+            samples[i].append(time_once(run, ks[i]))
+    return [_rate(s, k) for s, k in zip(samples, ks, strict=True)]
+
+
+def _rate(samples: list[tuple[float, float]], k: int) -> Rate:
+    wall = [w for w, _ in samples]
+    return Rate(max(wall), statistics.median(wall), max(c for _, c in samples), k, len(samples))
 
 
 def timed(fn: Callable[[], object]) -> Callable[[int], float]:

@@ -14,9 +14,11 @@ Side by side in one run (issue 4's Speed section):
   ``gym.vector.SyncVectorEnv`` of ``--swimmer-vec`` (16) copies, and ``CartPole-v1`` through
   ``gym.make`` and its native ``CartPoleVectorEnv`` (``gym.make_vec``), when installed.
 
-Protocol: random actions are drawn before the timed loop (a cyclic buffer, uniform in the action
-box, or 0/1 for CartPole); each env is reset once, stepped once as a warm-up (which also compiles
-or loads the kernels), then timed in ``--repeats`` runs of about ``--target-s`` seconds each.
+Protocol: every env is built first; random actions are drawn before the timed loop (a cyclic
+buffer, uniform in the action box, or 0/1 for CartPole); each env is reset once, stepped once as
+a warm-up (which also compiles or loads the kernels) and calibrated to about ``--target-s``
+seconds per run; then ``--repeats`` rounds time every env once each, so that a slow spell of the
+shared machine touches all rows of a round rather than one (the ratios are what matter).
 Episode ends are part of the loop, as in a rollout: a single env is reset by the loop when it
 terminates or truncates, a vector env resets its sub-envs itself (autoreset). Env steps/s of a
 vector env = num_envs x vector steps/s. The figure shown is the best run; the median is beside it.
@@ -31,7 +33,7 @@ import time
 
 import gymnasium as gym
 import numpy as np
-from _common import fmt_rate, load_average, machine_header, measure, print_table
+from _common import fmt_rate, load_average, machine_header, measure_interleaved, print_table
 
 import particle_gym  # noqa: F401  (registers the ids)
 
@@ -91,23 +93,18 @@ def vector_runner(envs: gym.vector.VectorEnv, actions: np.ndarray):
     return run
 
 
-def bench_single(make, args, rng):
+def single_case(make, rng):
+    """(env, run) for a single env: reset, actions drawn, runner built."""
     env = make()
     env.reset(seed=0)
-    env.action_space.seed(0)
-    actions = action_buffer(env.action_space, None, rng)
-    r = measure(single_runner(env, actions), args.target_s, args.repeats)
-    env.close()
-    return r.best, r.median, r.cpu_best
+    return env, single_runner(env, action_buffer(env.action_space, None, rng))
 
 
-def bench_vector(make, num_envs, args, rng):
+def vector_case(make, num_envs, rng):
+    """(env, run) for a vector env of ``num_envs``."""
     envs = make()
     envs.reset(seed=0)
-    actions = action_buffer(envs.single_action_space, num_envs, rng)
-    r = measure(vector_runner(envs, actions), args.target_s, args.repeats)
-    envs.close()
-    return r.best * num_envs, r.median * num_envs, r.cpu_best * num_envs
+    return envs, vector_runner(envs, action_buffer(envs.single_action_space, num_envs, rng))
 
 
 def main(argv=None) -> int:
@@ -141,28 +138,23 @@ def main(argv=None) -> int:
     print(f"protocol: best of {args.repeats} runs of ~{args.target_s} s (median beside it)")
     print()
     rng = np.random.default_rng(0)
-    rows = []  # [label, setting, api, num_envs, best, median, per CPU-second]
+    cases = []  # [label, setting, api, num_envs, env, run]
 
-    def add(label, setting, api, num_envs, result):
-        best, median, cpu = result
-        rows.append([label, setting, api, num_envs, best, median, cpu])
-        print(f"  {label} {setting} {api} {num_envs}: {fmt_rate(best)} env-steps/s "
-              f"(load {load_average()})", file=sys.stderr, flush=True)
+    def add(label, setting, api, num_envs, case):
+        cases.append([label, setting, api, num_envs, *case])
 
     have_mujoco = importlib.util.find_spec("mujoco") is not None
     if have_mujoco:
-        add("Swimmer-v5", "-", "gym.make", 1,
-            bench_single(lambda: gym.make("Swimmer-v5"), args, rng))
+        add("Swimmer-v5", "-", "gym.make", 1, single_case(lambda: gym.make("Swimmer-v5"), rng))
     env_id = args.env_id
     short = env_id.split("/")[-1]
     for setting, kwargs in (("default", {}), ("heavy", HEAVY)):
         add(short, setting, "gym.make", 1,
-            bench_single(lambda kw=kwargs: gym.make(env_id, **kw), args, rng))
+            single_case(lambda kw=kwargs: gym.make(env_id, **kw), rng))
     for setting, kwargs in (("default", {}), ("heavy", HEAVY)):
         for n in args.sizes:
             add(short, setting, "gym.make_vec (native)", n,
-                bench_vector(lambda kw=kwargs, n=n: gym.make_vec(env_id, num_envs=n, **kw), n,
-                             args, rng))
+                vector_case(lambda kw=kwargs, n=n: gym.make_vec(env_id, num_envs=n, **kw), n, rng))
     if args.serial_vector:
         # the same vector env with the batch threads off: PARALLEL_MIN_ENVS, which the batch reads
         # when it is built, raised in this process only (a measurement aid, not an API)
@@ -173,23 +165,30 @@ def main(argv=None) -> int:
         try:
             for setting, kwargs in (("default", {}), ("heavy", HEAVY)):
                 for n in [n for n in args.sizes if n >= saved]:
-                    def make(kw=kwargs, n=n):
-                        envs = gym.make_vec(env_id, num_envs=n, **kw)
-                        if getattr(envs.unwrapped.batch, "_parallel", True):
-                            raise RuntimeError("--serial-vector could not switch the threads off")
-                        return envs
-                    add(short, setting, "gym.make_vec, serial", n, bench_vector(make, n, args, rng))
+                    envs, run = vector_case(
+                        lambda kw=kwargs, n=n: gym.make_vec(env_id, num_envs=n, **kw), n, rng)
+                    if getattr(envs.unwrapped.batch, "_parallel", True):
+                        raise RuntimeError("--serial-vector could not switch the threads off")
+                    add(short, setting, "gym.make_vec, serial", n, (envs, run))
         finally:
             batch_module.PARALLEL_MIN_ENVS = saved
     if have_mujoco:
         m = args.swimmer_vec
-        add("Swimmer-v5", "-", "SyncVectorEnv", m, bench_vector(
-            lambda: gym.vector.SyncVectorEnv([lambda: gym.make("Swimmer-v5")] * m), m, args, rng))
-    add("CartPole-v1", "-", "gym.make", 1, bench_single(lambda: gym.make("CartPole-v1"), args, rng))
+        add("Swimmer-v5", "-", "SyncVectorEnv", m, vector_case(
+            lambda: gym.vector.SyncVectorEnv([lambda: gym.make("Swimmer-v5")] * m), m, rng))
+    add("CartPole-v1", "-", "gym.make", 1, single_case(lambda: gym.make("CartPole-v1"), rng))
     for n in args.cartpole_vec:
-        add("CartPole-v1", "-", "gym.make_vec (native)", n, bench_vector(
+        add("CartPole-v1", "-", "gym.make_vec (native)", n, vector_case(
             lambda n=n: gym.make_vec("CartPole-v1", num_envs=n,
-                                     vectorization_mode="vector_entry_point"), n, args, rng))
+                                     vectorization_mode="vector_entry_point"), n, rng))
+
+    print(f"  {len(cases)} cases built, timing in {args.repeats} interleaved rounds "
+          f"(load {load_average()})", file=sys.stderr, flush=True)
+    rates = measure_interleaved([c[5] for c in cases], args.target_s, args.repeats)
+    rows = []  # [label, setting, api, num_envs, best, median, per CPU-second] in env steps
+    for (label, setting, api, n, env, _), r in zip(cases, rates, strict=True):
+        rows.append([label, setting, api, n, r.best * n, r.median * n, r.cpu_best * n])
+        env.close()
 
     swimmer = next((r[4] for r in rows if r[0] == "Swimmer-v5" and r[3] == 1), None)
     swimmer_cpu = next((r[6] for r in rows if r[0] == "Swimmer-v5" and r[3] == 1), None)
