@@ -19,7 +19,8 @@ Three things are printed:
    every substep is its own ``ParticleSystem.step`` call.
 3. Where threads over the batch start to pay: ``ParticleSystem(parallel=False)`` vs
    ``parallel=True`` at several ``num_envs``, for the env's two benchmark settings (default:
-   4 particles, rk4, 5 substeps per call; heavy: 10 particles, rk4, 10 substeps per call).
+   ChainReach-v0's registered particles, integrator and substeps per call; heavy: 10 particles,
+   rk4, 10 substeps per call), the chain of ``chain_model`` with that many particles.
 
 The numpy version is this file's own vectorised implementation of the same forces, integrators
 and collisions, written from the formulas (the kernels are not called): arrays of shape
@@ -468,7 +469,12 @@ def speed_section(model, args) -> None:
 def crossover_section(args) -> None:
     print(f"## 3. Serial vs parallel=True over the batch (best of {args.repeats})")
     print()
-    settings = [("default: 4 particles, rk4, 5 substeps/call", 4, "rk4", 5),
+    from particle_gym.envs.batch import ChainReachParams
+
+    # the env's registered defaults (as in bench_throughput.py) and the heavy setting
+    dflt = ChainReachParams()
+    settings = [(f"default: {dflt.n_particles} particles, {dflt.integrator}, {dflt.substeps} "
+                 "substeps/call", dflt.n_particles, dflt.integrator, dflt.substeps),
                 ("heavy: 10 particles, rk4, 10 substeps/call", 10, "rk4", 10)]
     rows, suggestions = crossover_table(args, settings)
     print_table(["setting", "num_envs", "serial sys-steps/s", "parallel, 1 thread",
