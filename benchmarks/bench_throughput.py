@@ -158,7 +158,7 @@ def main(argv=None) -> int:
     if args.serial_vector:
         # the same vector env with the batch threads off: PARALLEL_MIN_ENVS, which the batch reads
         # when it is built, raised in this process only (a measurement aid, not an API)
-        import particle_gym.envs.batch as batch_module
+        import particle_gym.physics.system as batch_module
 
         saved = batch_module.PARALLEL_MIN_ENVS
         batch_module.PARALLEL_MIN_ENVS = 1 << 62

@@ -18,8 +18,8 @@ import numpy as np
 from gymnasium import spaces
 
 from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem, kernels
+from particle_gym.physics import system as physics_system
 from particle_gym.physics.substeps import auto_substeps
-from particle_gym.physics.system import PARALLEL_MIN_ENVS
 from particle_gym.physics.validation import (
     check_choice,
     check_int,
@@ -186,7 +186,8 @@ class ChainBatch:
         self._energy = np.zeros((num_envs, 3))
         self.energy_budget = np.zeros(num_envs)
         self.energy_slack = self._energy_slack()
-        self._parallel = num_envs >= PARALLEL_MIN_ENVS
+        # read at construction, so a changed physics.system.PARALLEL_MIN_ENVS takes effect
+        self._parallel = num_envs >= physics_system.PARALLEL_MIN_ENVS
         self._step_kernel = self._pick_step_kernel()
 
     # --- limits ----------
