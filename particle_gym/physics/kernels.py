@@ -56,6 +56,19 @@ SPRING_MIN_LENGTH = 1e-12
 
 
 @njit(cache=True, _nrt=False)
+def spring_geometry(x, v, a, b):
+    """(|l|^2, l_dot . l) of the spring between particles a and b, with l = x_a - x_b (m^2, m^2/s);
+    shared by the spring force and the implicit solve's spring Jacobian."""
+    length2 = 0.0
+    ldot_l = 0.0
+    for k in range(x.shape[1]):
+        lk = x[a, k] - x[b, k]
+        length2 += lk * lk
+        ldot_l += (v[a, k] - v[b, k]) * lk
+    return length2, ldot_l
+
+
+@njit(cache=True, _nrt=False)
 def accumulate_forces(x, v, t, ctrl, params, f):
     """Clear ``f`` (n, d) and add every force object's contribution at state (x, v, t).
 
@@ -83,12 +96,7 @@ def accumulate_forces(x, v, t, ctrl, params, f):
     for s in range(spring_ij.shape[0]):
         a = spring_ij[s, 0]
         b = spring_ij[s, 1]
-        length2 = 0.0
-        ldot_l = 0.0
-        for k in range(d):
-            lk = x[a, k] - x[b, k]
-            length2 += lk * lk
-            ldot_l += (v[a, k] - v[b, k]) * lk
+        length2, ldot_l = spring_geometry(x, v, a, b)
         length = math.sqrt(length2)
         if length > SPRING_MIN_LENGTH:
             # scalar magnitude over |l|, so that f_a = -coef * l
@@ -315,12 +323,7 @@ def _implicit_rhs_and_springs(x, v, t, ctrl, h, params, scratch, band):
     for s in range(spring_ij.shape[0]):
         a = spring_ij[s, 0]
         b = spring_ij[s, 1]
-        length2 = 0.0
-        ldv = 0.0
-        for k in range(d):
-            lk = x[a, k] - x[b, k]
-            length2 += lk * lk
-            ldv += lk * (v[a, k] - v[b, k])
+        length2, ldv = spring_geometry(x, v, a, b)
         length = math.sqrt(length2)
         if length <= SPRING_MIN_LENGTH:
             continue
