@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
+from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem, kernels
 
 # ------------------------------------------------------------------------------------------------
 # (a) two particles on a damped spring, moving along a tilted line in 3-D. The stretch
@@ -262,11 +262,13 @@ def test_solve_ivp_drives_the_interface_and_agrees_with_rk4(chain_builder, dim):
 # ------------------------------------------------------------------------------------------------
 # A batch is a loop of single systems, bit for bit.
 
+# 6 envs: one-lane blocks; LANE_WIDTH + 5: a full block and a padded one (kernels.py, "Lanes")
+@pytest.mark.parametrize("num_envs", [6, kernels.LANE_WIDTH + 5])
 @pytest.mark.parametrize("parallel", [False, True])
 @pytest.mark.parametrize("method", list(INTEGRATORS))
-def test_batch_equals_loop_of_single_systems_bitwise(chain_builder, rng, method, parallel):
+def test_batch_equals_loop_of_single_systems_bitwise(chain_builder, rng, method, parallel,
+                                                     num_envs):
     model = chain_builder(2, 5).finalize()  # every force type and a box
-    num_envs = 6
     batch = ParticleSystem(model, num_envs, method, parallel=parallel, speed_limit=50.0)
     # a different state, time and control per env; fast enough that walls are hit
     batch.x[:] += rng.normal(0.0, 0.1, batch.x.shape)

@@ -314,7 +314,8 @@ class ChainBatch:
         sys = self.system
         self._step_kernel(sys._method, sys.x, sys.v, sys.t, sys.control, action,
                           self.actuated_index, p.max_force, self.h, self.substeps, sys._params,
-                          sys._walls, sys._scratch, self.speed_limit, self.energy_slack,
+                          sys._walls, sys._scratch, sys._lane_scratch, self.speed_limit,
+                          self.energy_slack,
                           self._x_before, self._v_before, self.last_action, self._contacts,
                           self._diverged, self._energy, self.energy_budget)
         reward, terminated, info = self._reward(self.last_action)

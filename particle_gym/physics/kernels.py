@@ -2,20 +2,30 @@
 
 Everything here is ``numba.njit(cache=True)``. Array shapes, with ``n`` particles, ``d`` = dim:
 
-* ``x, v, f, a, ctrl``: (n, d) for one system; the batch drivers take (num_envs, n, d).
+* per system: ``x, v, f, a, ctrl`` (n, d); the batch drivers take (num_envs, n, d).
+* per block of W systems ("lanes", see below): (n, d, W), and ``t`` (W,).
 * ``params``: ``Model.kernel_arrays``, a tuple of the model's force arrays (see ``model.py``).
 * ``walls``: ``Model.wall_arrays`` = (wall_point (n_walls, d), wall_normal (n_walls, d),
   wall_restitution (n_walls,), contact_epsilon).
 
+**Lanes.** The forces, the explicit integrators and the walls are written for a block of W
+systems stored lane-last, ``x[i, k, lane]`` = coordinate k of particle i in system ``lane``, so
+that the innermost loop of every formula runs over the systems with unit stride and compiles to
+SIMD instructions (4 float64 systems per AVX2 instruction, 8 per AVX-512). Each lane does exactly
+the arithmetic a single system would, in the same order, so a block's results are bitwise those
+of its systems stepped one by one. A single system is a block of one lane (``advance_system``,
+``accumulate_forces``); the batch drivers copy blocks of ``lane_width`` envs into lane-last
+scratch, step them, and copy them back.
+
 The derivative evaluation follows the handout's derivEval loop: clear the force accumulators,
 let each force object add its contribution, gather ``[v, f/m]``. For a particle system the
-position part of the derivative is the velocity itself, so ``accelerations`` returns only
+position part of the derivative is the velocity itself, so ``lane_accelerations`` returns only
 ``a = f/m``; the integrators read ``dx/dt = v`` straight from their stage velocities.
 
-``advance_system`` holds one branch per integrator: the explicit ones (euler, semi-implicit
-euler, midpoint, rk4, velocity Verlet) and ``implicit_euler_substep``, the linearised backward
-Euler of Baraff & Witkin with analytic spring and drag Jacobians, solved in O(n) for a chain.
-After every substep ``collide_substep`` resolves the walls.
+``_advance_lanes`` holds one branch per explicit integrator (euler, semi-implicit euler,
+midpoint, rk4, velocity Verlet); ``implicit_euler_substep`` is the linearised backward Euler of
+Baraff & Witkin with analytic spring and drag Jacobians, solved in O(n) for a chain, one system
+at a time. After every substep ``collide_substep`` resolves the walls.
 """
 
 from __future__ import annotations
@@ -23,7 +33,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import literally, njit, prange
 
 # Integrator codes (the names users pass are mapped in ``integrators.py``).
 EULER = 0
@@ -33,9 +43,18 @@ RK4 = 3
 VERLET = 4
 IMPLICIT_EULER = 5
 
-# Scratch slots, each (n, d), in ``scratch[env, slot]``.
+# Scratch slots, each (n, d) for a system or (n, d, W) for a block, in ``scratch[slot]``.
 _F, _X0, _V0, _XT, _VT, _ACC_X, _ACC_V, _A, _A2, _V_START = range(10)
 NUM_SCRATCH_SLOTS = 10
+# A block's scratch has GATHER_SLOTS more slots at its end: the block's copies of x, v and ctrl.
+GATHER_SLOTS = 3
+# Per-lane scratch, each (W,), in ``lane_scratch[block, slot]``: time, stage time, contacts of the
+# call, and three temporaries of the force and wall loops.
+_LT, _LT_STAGE, _LCONTACTS, _LTMP = 0, 1, 2, 3
+NUM_LANE_SLOTS = 6
+# Systems per block for the explicit integrators (implicit_euler: 1). Measured on the 10-particle
+# RK4 chain (docs/benchmarks.md): 16 lanes reach most of the SIMD gain, 32 a little more.
+LANE_WIDTH = 32
 # implicit_euler reuses slots the explicit methods use: f0 in _F, the right-hand side (then the
 # solution dv) in _IMP_RHS, the forward-eliminated right-hand side g in _IMP_G, and for a chain
 # the d x d diagonal blocks in _IMP_D .. _IMP_D + d - 1 and the off-diagonal blocks in
@@ -45,33 +64,48 @@ NUM_SCRATCH_SLOTS = 10
 _IMP_RHS, _IMP_G, _IMP_D, _IMP_O = 1, 2, 3, 6
 _IMP_BAND = NUM_SCRATCH_SLOTS
 
-# The innermost kernels (forces, gather, walls, axpy) take no reference counts (``_nrt=False``):
+# The innermost kernels (forces, gather, walls) take no reference counts (``_nrt=False``):
 # they allocate nothing and only read and write the arrays they are handed, and numba's atomic
 # reference counting of every array unpacked from ``params`` or passed into them cost more than
 # the arithmetic (measured 2.7x on a 4-particle RK4 step, bitwise identical results; see
 # docs/benchmarks.md, "Where the time goes"). A function marked so must not allocate arrays.
+# ``error_model="numpy"``: a float division by zero gives inf/nan (caught by the divergence
+# guard) instead of raising; numba's default check on every division keeps the lane loops from
+# being vectorised.
+_LANE_FLAGS = dict(cache=True, _nrt=False, error_model="numpy")
 
 # Below this spring length (m) the spring direction is undefined and the spring adds no force.
 SPRING_MIN_LENGTH = 1e-12
 
 
-@njit(cache=True, _nrt=False)
-def spring_geometry(x, v, a, b):
-    """(|l|^2, l_dot . l) of the spring between particles a and b, with l = x_a - x_b (m^2, m^2/s);
-    shared by the spring force and the implicit solve's spring Jacobian."""
-    length2 = 0.0
-    ldot_l = 0.0
-    for k in range(x.shape[1]):
-        lk = x[a, k] - x[b, k]
-        length2 += lk * lk
-        ldot_l += (v[a, k] - v[b, k]) * lk
-    return length2, ldot_l
+def lane_width(num_envs: int, method: int) -> int:
+    """Systems per block: LANE_WIDTH for an explicit integrator on num_envs >= LANE_WIDTH
+    systems, else 1 (implicit_euler is solved one system at a time)."""
+    return LANE_WIDTH if method != IMPLICIT_EULER and num_envs >= LANE_WIDTH else 1
 
 
-@njit(cache=True, _nrt=False)
-def accumulate_forces(x, v, t, ctrl, params, f):
-    """Clear ``f`` (n, d) and add every force object's contribution at state (x, v, t).
+@njit(**_LANE_FLAGS)
+def spring_geometry(x, v, a, b, length2, ldot_l, width):
+    """|l|^2 (m^2) and l_dot . l (m^2/s) of the spring between particles a and b, l = x_a - x_b,
+    for every lane into ``length2``, ``ldot_l`` (W,); shared by the spring force and the implicit
+    solve's spring Jacobian."""
+    width = literally(width)
+    d = x.shape[1]
+    for lane in range(width):
+        length2[lane] = 0.0
+        ldot_l[lane] = 0.0
+    for k in range(d):
+        for lane in range(width):
+            lk = x[a, k, lane] - x[b, k, lane]
+            length2[lane] += lk * lk
+            ldot_l[lane] += (v[a, k, lane] - v[b, k, lane]) * lk
 
+
+@njit(**_LANE_FLAGS)
+def lane_forces(x, v, t, ctrl, params, f, tmp, width):
+    """Clear ``f`` (n, d, W) and add every force object's contribution at state (x, v, t).
+
+    ``x, v, ctrl, f``: (n, d, W); ``t``: (W,) s; ``tmp``: (>= 3, W) workspace.
     Forces (handout, "Forces"): gravity f = m G; viscous drag f = -k v; damped spring
     f_a = -[ks(|l| - r) + kd (l_dot . l)/|l|] l/|l|, f_b = -f_a with l = x_a - x_b;
     point attractor f = -s m (x - c)/(|x - c|^2 + e^2)^1.5; wind f = base + amp sin(w t + phase);
@@ -79,58 +113,94 @@ def accumulate_forces(x, v, t, ctrl, params, f):
     """
     (mass, _inv_mass, gravity, drag, spring_ij, rest, ks, kd,
      att_c, att_s, att_e, wind_base, wind_amp, wind_w, wind_phase) = params
-    n, d = x.shape
+    width = literally(width)
+    n, d = x.shape[0], x.shape[1]
     # 1. clear the accumulators; the control force is the first contribution
     for i in range(n):
         for k in range(d):
-            f[i, k] = ctrl[i, k]
+            for lane in range(width):
+                f[i, k, lane] = ctrl[i, k, lane]
     # 2. every force object adds its contribution
     for g in range(gravity.shape[0]):
         for i in range(n):
             for k in range(d):
-                f[i, k] += mass[i] * gravity[g, k]
+                weight = mass[i] * gravity[g, k]
+                for lane in range(width):
+                    f[i, k, lane] += weight
     for q in range(drag.shape[0]):
         for i in range(n):
             for k in range(d):
-                f[i, k] -= drag[q] * v[i, k]
+                for lane in range(width):
+                    f[i, k, lane] -= drag[q] * v[i, k, lane]
+    length2, ldot_l, coef = tmp[0], tmp[1], tmp[2]
     for s in range(spring_ij.shape[0]):
         a = spring_ij[s, 0]
         b = spring_ij[s, 1]
-        length2, ldot_l = spring_geometry(x, v, a, b)
-        length = math.sqrt(length2)
-        if length > SPRING_MIN_LENGTH:
-            # scalar magnitude over |l|, so that f_a = -coef * l
-            coef = (ks[s] * (length - rest[s]) + kd[s] * ldot_l / length) / length
-            for k in range(d):
-                fk = coef * (x[a, k] - x[b, k])
-                f[a, k] -= fk
-                f[b, k] += fk
+        spring_geometry(x, v, a, b, length2, ldot_l, width)
+        for lane in range(width):
+            length = math.sqrt(length2[lane])
+            # scalar magnitude over |l|, so that f_a = -coef * l (no force when |l| ~ 0)
+            c = (ks[s] * (length - rest[s]) + kd[s] * ldot_l[lane] / length) / length
+            coef[lane] = c if length > SPRING_MIN_LENGTH else 0.0
+        for k in range(d):
+            for lane in range(width):
+                fk = coef[lane] * (x[a, k, lane] - x[b, k, lane])
+                f[a, k, lane] -= fk
+                f[b, k, lane] += fk
+    r2, scale = tmp[0], tmp[1]
     for c in range(att_s.shape[0]):
         e2 = att_e[c] * att_e[c]
         for i in range(n):
-            r2 = 0.0
+            for lane in range(width):
+                r2[lane] = 0.0
             for k in range(d):
-                r2 += (x[i, k] - att_c[c, k]) ** 2
-            scale = att_s[c] * mass[i] / ((r2 + e2) * math.sqrt(r2 + e2))
+                for lane in range(width):
+                    r2[lane] += (x[i, k, lane] - att_c[c, k]) ** 2
+            for lane in range(width):
+                scale[lane] = att_s[c] * mass[i] / ((r2[lane] + e2) * math.sqrt(r2[lane] + e2))
             for k in range(d):
-                f[i, k] -= scale * (x[i, k] - att_c[c, k])
+                for lane in range(width):
+                    f[i, k, lane] -= scale[lane] * (x[i, k, lane] - att_c[c, k])
+    s_t = tmp[0]
     for w in range(wind_w.shape[0]):
-        s_t = math.sin(wind_w[w] * t + wind_phase[w])
+        for lane in range(width):
+            s_t[lane] = math.sin(wind_w[w] * t[lane] + wind_phase[w])
         for i in range(n):
             for k in range(d):
-                f[i, k] += wind_base[w, k] + wind_amp[w, k] * s_t
+                for lane in range(width):
+                    f[i, k, lane] += wind_base[w, k] + wind_amp[w, k] * s_t[lane]
 
 
-@njit(cache=True, _nrt=False)
-def accelerations(x, v, t, ctrl, params, f, a):
-    """Derivative evaluation for one system: fill ``f`` (forces, N) and ``a = f/m`` (m/s^2)."""
-    accumulate_forces(x, v, t, ctrl, params, f)
+@njit(**_LANE_FLAGS)
+def lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width):
+    """Derivative evaluation for a block: fill ``f`` (forces, N) and ``a = f/m`` (m/s^2),
+    all (n, d, W)."""
+    width = literally(width)
+    lane_forces(x, v, t, ctrl, params, f, tmp, width)
     inv_mass = params[1]
-    n, d = x.shape
+    n, d = x.shape[0], x.shape[1]
     # 3. gather: dv/dt = f/m (dx/dt = v needs no copy)
     for i in range(n):
         for k in range(d):
-            a[i, k] = f[i, k] * inv_mass[i]
+            for lane in range(width):
+                a[i, k, lane] = f[i, k, lane] * inv_mass[i]
+
+
+@njit(cache=True)
+def accumulate_forces(x, v, t, ctrl, params, f):
+    """``lane_forces`` for one system: x, v, ctrl, f (n, d) C-contiguous, t (s) a number."""
+    n, d = x.shape
+    lane_forces(x.reshape((n, d, 1)), v.reshape((n, d, 1)), np.full(1, t),
+                ctrl.reshape((n, d, 1)), params, f.reshape((n, d, 1)), np.empty((3, 1)), 1)
+
+
+@njit(cache=True)
+def accelerations(x, v, t, ctrl, params, f, a):
+    """``lane_accelerations`` for one system: fill ``f`` (N) and ``a = f/m`` (m/s^2), (n, d)."""
+    n, d = x.shape
+    lane_accelerations(x.reshape((n, d, 1)), v.reshape((n, d, 1)), np.full(1, t),
+                       ctrl.reshape((n, d, 1)), params, f.reshape((n, d, 1)),
+                       a.reshape((n, d, 1)), np.empty((3, 1)), 1)
 
 
 @njit(cache=True)
@@ -171,14 +241,32 @@ PENETRATION_TOLERANCE = 1e-12  # m; a projection leaves a round-off depth of ~1e
 
 
 @njit(cache=True, _nrt=False)
-def collide_substep(x, v, v_start, h, walls):
+def _normals_orthogonal_or_parallel(normal):
+    """True if every two wall normals (unit, (n_walls, d)) are orthogonal or parallel, as in a
+    box. Moving a particle onto wall j along N_j changes its depth behind wall i by
+    -D_j (N_j . N_i): nothing for orthogonal walls, and for parallel ones it leaves the particle
+    on plane j, in front of i unless the walls face each other with no gap. One pass is then
+    enough."""
+    for a in range(normal.shape[0]):
+        for b in range(a + 1, normal.shape[0]):
+            dot = 0.0
+            for k in range(normal.shape[1]):
+                dot += normal[a, k] * normal[b, k]
+            if not (dot == 0.0 or abs(dot) == 1.0):
+                return False
+    return True
+
+
+@njit(**_LANE_FLAGS)
+def collide_substep(x, v, v_start, h, walls, contacts, tmp, width):
     """Collisions at the end of a substep of ``h`` seconds: ``collide`` with the impact speed
     taken at the wall, a resting-contact rule, and repeated position passes until no particle
     is behind a wall.
 
-    ``v_start`` (n, d) is the velocity at the start of the substep. Detection and penetration fix
-    as in ``collide``; the response is the handout's V' = V_T - k_r V_N with V_N the normal
-    velocity *at the wall*:
+    Lanes: ``x, v, v_start`` (n, d, W), ``v_start`` the velocity at the start of the substep;
+    ``contacts`` (W,) is incremented by each lane's contacts, ``tmp`` (>= 3, W) workspace.
+    Detection and penetration fix as in ``collide``; the response is the handout's
+    V' = V_T - k_r V_N with V_N the normal velocity *at the wall*:
 
     * A particle found a depth D behind the wall crossed it during the substep; under the normal
       acceleration a_N = N.(V - V_start)/h it was slower (or faster) there:
@@ -196,59 +284,70 @@ def collide_substep(x, v, v_start, h, walls):
       4e-5 m at 1 ms); lower bounces end in rest.
 
     Returns the number of contacts (resting ones included; at most one per particle and wall in
-    the first pass, the repeated position passes add none).
+
+    Contacts are counted resting ones included; at most one per particle and wall in the first
+    pass, the repeated position passes add none.
     """
+    width = literally(width)
     point, normal, restitution, eps = walls
-    n, d = x.shape
-    contacts = 0
+    n, d = x.shape[0], x.shape[1]
+    depth, vn, dvn = tmp[0], tmp[1], tmp[2]
     moved = False
     for w in range(normal.shape[0]):
         for i in range(n):
-            depth = 0.0
-            vn = 0.0
-            dvn = 0.0
+            for lane in range(width):
+                depth[lane] = 0.0
+                vn[lane] = 0.0
+                dvn[lane] = 0.0
             for k in range(d):
-                depth += (x[i, k] - point[w, k]) * normal[w, k]
-                vn += v[i, k] * normal[w, k]
-                dvn += (v[i, k] - v_start[i, k]) * normal[w, k]
-            if depth < eps:
-                if vn < 0.0:
-                    # normal speed at the wall: V_N,wall^2 = V_N^2 - 2 a_N D (D < 0 behind it)
-                    wall_speed2 = vn * vn - 2.0 * (dvn / h) * depth if depth < 0.0 else vn * vn
-                    if wall_speed2 <= 0.0 or vn >= 3.0 * dvn:
-                        vn_new = 0.0  # resting contact
-                    else:
-                        vn_new = restitution[w] * math.sqrt(wall_speed2)  # V' = V_T - k_r V_N
-                    for k in range(d):
-                        v[i, k] += (vn_new - vn) * normal[w, k]
-                    contacts += 1
-                if depth < 0.0:
-                    moved = True
-                    for k in range(d):
-                        x[i, k] -= depth * normal[w, k]
-    if not moved or normal.shape[0] < 2:
-        return contacts  # nothing was moved, so nothing can have been pushed behind a wall
+                for lane in range(width):
+                    depth[lane] += (x[i, k, lane] - point[w, k]) * normal[w, k]
+                    vn[lane] += v[i, k, lane] * normal[w, k]
+                    dvn[lane] += (v[i, k, lane] - v_start[i, k, lane]) * normal[w, k]
+            for lane in range(width):
+                if depth[lane] < eps:
+                    if vn[lane] < 0.0:
+                        # normal speed at the wall: V_N,wall^2 = V_N^2 - 2 a_N D (D < 0 behind it)
+                        wall_speed2 = vn[lane] * vn[lane]
+                        if depth[lane] < 0.0:
+                            wall_speed2 -= 2.0 * (dvn[lane] / h) * depth[lane]
+                        if wall_speed2 <= 0.0 or vn[lane] >= 3.0 * dvn[lane]:
+                            vn_new = 0.0  # resting contact
+                        else:
+                            vn_new = restitution[w] * math.sqrt(wall_speed2)  # V' = V_T - k_r V_N
+                        for k in range(d):
+                            v[i, k, lane] += (vn_new - vn[lane]) * normal[w, k]
+                        contacts[lane] += 1.0
+                    if depth[lane] < 0.0:
+                        moved = True
+                        for k in range(d):
+                            x[i, k, lane] -= depth[lane] * normal[w, k]
+    if not moved or normal.shape[0] < 2 or _normals_orthogonal_or_parallel(normal):
+        return  # nothing was moved, or no move onto one wall can push a particle behind another
     for _ in range(MAX_COLLISION_PASSES):
         penetrating = False
         for w in range(normal.shape[0]):
             for i in range(n):
-                depth = 0.0
-                vn = 0.0
+                for lane in range(width):
+                    depth[lane] = 0.0
+                    vn[lane] = 0.0
                 for k in range(d):
-                    depth += (x[i, k] - point[w, k]) * normal[w, k]
-                    vn += v[i, k] * normal[w, k]
-                if depth < -PENETRATION_TOLERANCE:
-                    penetrating = True
-                    if vn < 0.0:
-                        # not counted again: the impacts of this substep were counted above
-                        impulse = (1.0 + restitution[w]) * vn
+                    for lane in range(width):
+                        depth[lane] += (x[i, k, lane] - point[w, k]) * normal[w, k]
+                        vn[lane] += v[i, k, lane] * normal[w, k]
+                for lane in range(width):
+                    if depth[lane] < -PENETRATION_TOLERANCE:
+                        penetrating = True
+                        if vn[lane] < 0.0:
+                            # not counted again: the impacts of this substep were counted above
+                            impulse = (1.0 + restitution[w]) * vn[lane]
+                            for k in range(d):
+                                v[i, k, lane] -= impulse * normal[w, k]
                         for k in range(d):
-                            v[i, k] -= impulse * normal[w, k]
-                    for k in range(d):
-                        x[i, k] -= depth * normal[w, k]
+                            x[i, k, lane] -= depth[lane] * normal[w, k]
         if not penetrating:
             break
-    return contacts
+
 
 
 # --- implicit Euler (Baraff & Witkin, "Large Steps in Cloth Simulation", 1998) ----------------
@@ -293,6 +392,9 @@ def _implicit_rhs_and_springs(x, v, t, ctrl, h, params, scratch, band):
     (mass, _inv_mass, _gravity, drag, spring_ij, rest, ks, kd,
      _ac, _as, _ae, _wb, _wa, _ww, _wp) = params
     n, d = x.shape
+    x3 = x.reshape((n, d, 1))  # one lane, for spring_geometry
+    v3 = v.reshape((n, d, 1))
+    geometry = np.empty((2, 1))
     f = scratch[_F]
     rhs = scratch[_IMP_RHS]
     accumulate_forces(x, v, t, ctrl, params, f)
@@ -323,7 +425,9 @@ def _implicit_rhs_and_springs(x, v, t, ctrl, h, params, scratch, band):
     for s in range(spring_ij.shape[0]):
         a = spring_ij[s, 0]
         b = spring_ij[s, 1]
-        length2, ldv = spring_geometry(x, v, a, b)
+        spring_geometry(x3, v3, a, b, geometry[0], geometry[1], 1)
+        length2 = geometry[0, 0]
+        ldv = geometry[1, 0]
         length = math.sqrt(length2)
         if length <= SPRING_MIN_LENGTH:
             continue
@@ -473,103 +577,102 @@ def implicit_euler_substep(x, v, t, ctrl, h, params, scratch, band):
             x[i, k] += h * v[i, k]
 
 
-@njit(cache=True, _nrt=False)
-def _axpy(out, base, h, rate):
-    """out = base + h * rate, elementwise over (n, d)."""
-    n, d = out.shape
-    for i in range(n):
-        for k in range(d):
-            out[i, k] = base[i, k] + h * rate[i, k]
+@njit(**_LANE_FLAGS)
+def _advance_lanes(method, x, v, ctrl, h, num_substeps, params, walls, scratch, lanes, width):
+    """Advance a block of W systems by ``num_substeps`` substeps of ``h`` seconds with an explicit
+    integrator, colliding after each.
 
-
-@njit(cache=True)
-def advance_system(method, x, v, t, ctrl, h, num_substeps, params, walls, scratch):
-    """Advance one system by ``num_substeps`` substeps of ``h`` seconds, colliding after each.
-
-    ``x, v`` (n, d) are updated in place; ``scratch`` is (NUM_SCRATCH_SLOTS, n, d), or
-    (``scratch_slots(...)``, n, d) for implicit_euler on a spring graph that is not a chain.
-    Collisions: ``collide_substep`` (the handout's response with the impact speed at the wall,
-    resting contact, no particle left behind a wall). Returns (new time, number of wall contacts).
+    ``x, v, ctrl``: (n, d, W) C-contiguous, updated in place; ``scratch``: (>= NUM_SCRATCH_SLOTS,
+    n, d, W); ``lanes``: (NUM_LANE_SLOTS, W), whose ``_LT`` row holds each system's time (s) and is
+    advanced, and whose ``_LCONTACTS`` row gets the wall contacts of the call added.
     """
-    n, d = x.shape
+    width = literally(width)
+    n, d = x.shape[0], x.shape[1]
+    size = n * d * width
+    t = lanes[_LT]
+    t_stage = lanes[_LT_STAGE]
+    contacts = lanes[_LCONTACTS]
+    tmp = lanes[_LTMP:_LTMP + 3]
     f = scratch[_F]
-    x0 = scratch[_X0]
-    v0 = scratch[_V0]
+    a = scratch[_A]
+    # the elementwise updates run over flat views of the (n, d, W) blocks
+    xf = x.reshape(size)
+    vf = v.reshape(size)
+    x0 = scratch[_X0].reshape(size)
+    v0 = scratch[_V0].reshape(size)
     xt = scratch[_XT]
     vt = scratch[_VT]
-    acc_x = scratch[_ACC_X]
-    acc_v = scratch[_ACC_V]
-    a = scratch[_A]
+    xtf = xt.reshape(size)
+    vtf = vt.reshape(size)
+    acc_x = scratch[_ACC_X].reshape(size)
+    acc_v = scratch[_ACC_V].reshape(size)
+    af = a.reshape(size)
     a2 = scratch[_A2]
+    a2f = a2.reshape(size)
     v_start = scratch[_V_START]
-    contacts = 0
-    band = 0
+    v_startf = v_start.reshape(size)
     if method == VERLET:
         # the first force evaluation of a call; later substeps reuse the last one
-        accelerations(x, v, t, ctrl, params, f, a)
-    elif method == IMPLICIT_EULER:
-        # the structure of the matrix is decided once per call, not per substep
-        band = _spring_band(params[4])
-        if band > 1 and scratch.shape[0] < _IMP_BAND + d * (band + 1):
-            raise ValueError("scratch too small for implicit_euler on a non-chain spring graph: "
-                             "allocate it with new_scratch(..., slots=scratch_slots(...))")
+        lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width)
     for _ in range(num_substeps):
-        v_start[:, :] = v
+        for j in range(size):
+            v_startf[j] = vf[j]
         if method == EULER:
             # y <- y + h f(y)
-            accelerations(x, v, t, ctrl, params, f, a)
-            for i in range(n):
-                for k in range(d):
-                    x[i, k] += h * v[i, k]
-                    v[i, k] += h * a[i, k]
+            lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width)
+            for j in range(size):
+                xf[j] += h * vf[j]
+                vf[j] += h * af[j]
         elif method == SEMI_IMPLICIT_EULER:
             # v <- v + h a(x, v); x <- x + h v (the new v)
-            accelerations(x, v, t, ctrl, params, f, a)
-            for i in range(n):
-                for k in range(d):
-                    v[i, k] += h * a[i, k]
-                    x[i, k] += h * v[i, k]
+            lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width)
+            for j in range(size):
+                vf[j] += h * af[j]
+                xf[j] += h * vf[j]
         elif method == MIDPOINT:
             # y <- y + h f(y + (h/2) f(y))
-            accelerations(x, v, t, ctrl, params, f, a)
-            _axpy(xt, x, 0.5 * h, v)
-            _axpy(vt, v, 0.5 * h, a)
-            accelerations(xt, vt, t + 0.5 * h, ctrl, params, f, a)
-            for i in range(n):
-                for k in range(d):
-                    x[i, k] += h * vt[i, k]
-                    v[i, k] += h * a[i, k]
+            lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width)
+            for j in range(size):
+                xtf[j] = xf[j] + 0.5 * h * vf[j]
+                vtf[j] = vf[j] + 0.5 * h * af[j]
+            for lane in range(width):
+                t_stage[lane] = t[lane] + 0.5 * h
+            lane_accelerations(xt, vt, t_stage, ctrl, params, f, a, tmp, width)
+            for j in range(size):
+                xf[j] += h * vtf[j]
+                vf[j] += h * af[j]
         elif method == RK4:
             # k1 = f(y), k2 = f(y + h/2 k1), k3 = f(y + h/2 k2), k4 = f(y + h k3)
             # y <- y + h/6 (k1 + 2 k2 + 2 k3 + k4); position rates are the stage velocities
-            x0[:, :] = x
-            v0[:, :] = v
-            accelerations(x0, v0, t, ctrl, params, f, a)
-            for i in range(n):
-                for k in range(d):
-                    acc_x[i, k] = v0[i, k]
-                    acc_v[i, k] = a[i, k]
-                    xt[i, k] = x0[i, k] + 0.5 * h * v0[i, k]
-                    vt[i, k] = v0[i, k] + 0.5 * h * a[i, k]
-            accelerations(xt, vt, t + 0.5 * h, ctrl, params, f, a)
-            for i in range(n):
-                for k in range(d):
-                    acc_x[i, k] += 2.0 * vt[i, k]
-                    acc_v[i, k] += 2.0 * a[i, k]
-                    xt[i, k] = x0[i, k] + 0.5 * h * vt[i, k]
-                    vt[i, k] = v0[i, k] + 0.5 * h * a[i, k]
-            accelerations(xt, vt, t + 0.5 * h, ctrl, params, f, a)
-            for i in range(n):
-                for k in range(d):
-                    acc_x[i, k] += 2.0 * vt[i, k]
-                    acc_v[i, k] += 2.0 * a[i, k]
-                    xt[i, k] = x0[i, k] + h * vt[i, k]
-                    vt[i, k] = v0[i, k] + h * a[i, k]
-            accelerations(xt, vt, t + h, ctrl, params, f, a)
-            for i in range(n):
-                for k in range(d):
-                    x[i, k] = x0[i, k] + (h / 6.0) * (acc_x[i, k] + vt[i, k])
-                    v[i, k] = v0[i, k] + (h / 6.0) * (acc_v[i, k] + a[i, k])
+            for j in range(size):
+                x0[j] = xf[j]
+                v0[j] = vf[j]
+            lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width)
+            for j in range(size):
+                acc_x[j] = v0[j]
+                acc_v[j] = af[j]
+                xtf[j] = x0[j] + 0.5 * h * v0[j]
+                vtf[j] = v0[j] + 0.5 * h * af[j]
+            for lane in range(width):
+                t_stage[lane] = t[lane] + 0.5 * h
+            lane_accelerations(xt, vt, t_stage, ctrl, params, f, a, tmp, width)
+            for j in range(size):
+                acc_x[j] += 2.0 * vtf[j]
+                acc_v[j] += 2.0 * af[j]
+                xtf[j] = x0[j] + 0.5 * h * vtf[j]
+                vtf[j] = v0[j] + 0.5 * h * af[j]
+            lane_accelerations(xt, vt, t_stage, ctrl, params, f, a, tmp, width)
+            for j in range(size):
+                acc_x[j] += 2.0 * vtf[j]
+                acc_v[j] += 2.0 * af[j]
+                xtf[j] = x0[j] + h * vtf[j]
+                vtf[j] = v0[j] + h * af[j]
+            for lane in range(width):
+                t_stage[lane] = t[lane] + h
+            lane_accelerations(xt, vt, t_stage, ctrl, params, f, a, tmp, width)
+            for j in range(size):
+                xf[j] = x0[j] + (h / 6.0) * (acc_x[j] + vtf[j])
+                vf[j] = v0[j] + (h / 6.0) * (acc_v[j] + af[j])
         elif method == VERLET:
             # velocity Verlet: x <- x + h v + h^2/2 a;  v_half = v + h/2 a;
             # a' = a(x, v_pred, t + h) with v_pred = v_half + h/2 a = v + h a;
@@ -580,21 +683,115 @@ def advance_system(method, x, v, t, ctrl, h, num_substeps, params, walls, scratc
             # order stays 2 (at v_half, off by O(h), it would fall to 1); this is the
             # lambda = 1 member of Groot & Warren's (1997) modified velocity Verlet. Cost: on
             # pure damping (a = -c v) the real-axis stability limit is h c <= 1 (2 at v_half).
-            for i in range(n):
-                for k in range(d):
-                    x[i, k] += h * v[i, k] + 0.5 * h * h * a[i, k]
-                    v[i, k] += 0.5 * h * a[i, k]
-                    vt[i, k] = v[i, k] + 0.5 * h * a[i, k]
-            accelerations(x, vt, t + h, ctrl, params, f, a2)
-            for i in range(n):
-                for k in range(d):
-                    v[i, k] += 0.5 * h * a2[i, k]
-                    a[i, k] = a2[i, k]
-        elif method == IMPLICIT_EULER:
-            implicit_euler_substep(x, v, t, ctrl, h, params, scratch, band)
+            for j in range(size):
+                xf[j] += h * vf[j] + 0.5 * h * h * af[j]
+                vf[j] += 0.5 * h * af[j]
+                vtf[j] = vf[j] + 0.5 * h * af[j]
+            for lane in range(width):
+                t_stage[lane] = t[lane] + h
+            lane_accelerations(x, vt, t_stage, ctrl, params, f, a2, tmp, width)
+            for j in range(size):
+                vf[j] += 0.5 * h * a2f[j]
+                af[j] = a2f[j]
+        for lane in range(width):
+            t[lane] += h
+        collide_substep(x, v, v_start, h, walls, contacts, tmp, width)
+
+
+@njit(cache=True)
+def _advance_implicit(x, v, t, ctrl, h, num_substeps, params, walls, scratch):
+    """``advance_system`` for implicit_euler: one system, x, v (n, d), scratch (slots, n, d)."""
+    n, d = x.shape
+    # the structure of the matrix is decided once per call, not per substep
+    band = _spring_band(params[4])
+    if band > 1 and scratch.shape[0] < _IMP_BAND + d * (band + 1):
+        raise ValueError("scratch too small for implicit_euler on a non-chain spring graph: "
+                         "allocate it with new_scratch(..., slots=scratch_slots(...))")
+    v_start = scratch[_V_START]
+    lanes = np.zeros((NUM_LANE_SLOTS, 1))
+    for _ in range(num_substeps):
+        for i in range(n):
+            for k in range(d):
+                v_start[i, k] = v[i, k]
+        implicit_euler_substep(x, v, t, ctrl, h, params, scratch, band)
         t += h
-        contacts += collide_substep(x, v, v_start, h, walls)
-    return t, contacts
+        collide_substep(x.reshape((n, d, 1)), v.reshape((n, d, 1)), v_start.reshape((n, d, 1)),
+                        h, walls, lanes[_LCONTACTS], lanes[_LTMP:_LTMP + 3], 1)
+    return t, int(lanes[_LCONTACTS, 0])
+
+
+@njit(cache=True)
+def advance_system(method, x, v, t, ctrl, h, num_substeps, params, walls, scratch):
+    """Advance one system by ``num_substeps`` substeps of ``h`` seconds, colliding after each.
+
+    ``x, v, ctrl`` (n, d) C-contiguous, ``x, v`` updated in place; ``scratch`` is
+    (NUM_SCRATCH_SLOTS, n, d), or (``scratch_slots(...)``, n, d) for implicit_euler on a spring
+    graph that is not a chain. Collisions: ``collide_substep`` (the handout's response with the
+    impact speed at the wall, resting contact, no particle left behind a wall).
+    Returns (new time, number of wall contacts).
+    """
+    n, d = x.shape
+    if method == IMPLICIT_EULER:
+        return _advance_implicit(x, v, t, ctrl, h, num_substeps, params, walls, scratch)
+    lanes = np.zeros((NUM_LANE_SLOTS, 1))
+    lanes[_LT, 0] = t
+    _advance_lanes(method, x.reshape((n, d, 1)), v.reshape((n, d, 1)), ctrl.reshape((n, d, 1)),
+                   h, num_substeps, params, walls,
+                   scratch.reshape((scratch.shape[0], n, d, 1)), lanes, 1)
+    return lanes[_LT, 0], int(lanes[_LCONTACTS, 0])
+
+
+@njit(cache=True)
+def _advance_block(block, method, x, v, t, ctrl, h, num_substeps, params, walls, scratch,
+                   lane_scratch):
+    """Advance the envs of block ``block`` (envs block * W .. block * W + W - 1 of the batch).
+
+    Their new times (s) are left in ``lane_scratch[block, _LT]`` and their wall contacts in
+    ``lane_scratch[block, _LCONTACTS]``, lane by lane; ``t`` itself is not written (the env step
+    keeps the old time of a step it rolls back). A block wider than one env is copied into the
+    scratch's gather slots lane-last, stepped there and copied back; lanes past the batch's last
+    env step a copy of it, whose result is dropped.
+    """
+    num_envs, n, d = x.shape
+    width = lane_scratch.shape[2]
+    first = block * width
+    count = min(width, num_envs - first)
+    lanes = lane_scratch[block]
+    blk = scratch[block]
+    for lane in range(width):
+        lanes[_LT, lane] = t[min(first + lane, num_envs - 1)]
+        lanes[_LCONTACTS, lane] = 0.0
+    if method == IMPLICIT_EULER:  # one env per block (lane_width)
+        slots = blk.shape[0]
+        t_end, hits = _advance_implicit(x[first], v[first], t[first], ctrl[first], h,
+                                        num_substeps, params, walls,
+                                        blk.reshape((slots, n, d)))
+        lanes[_LT, 0] = t_end
+        lanes[_LCONTACTS, 0] = hits
+    elif width == 1:  # one env steps in place
+        _advance_lanes(method, x[first].reshape((n, d, 1)), v[first].reshape((n, d, 1)),
+                       ctrl[first].reshape((n, d, 1)), h, num_substeps, params, walls, blk,
+                       lanes, 1)
+    elif width == LANE_WIDTH:
+        g = blk.shape[0] - GATHER_SLOTS
+        bx = blk[g]
+        bv = blk[g + 1]
+        bc = blk[g + 2]
+        for lane in range(width):
+            e = first + min(lane, count - 1)
+            for i in range(n):
+                for k in range(d):
+                    bx[i, k, lane] = x[e, i, k]
+                    bv[i, k, lane] = v[e, i, k]
+                    bc[i, k, lane] = ctrl[e, i, k]
+        _advance_lanes(method, bx, bv, bc, h, num_substeps, params, walls, blk, lanes, LANE_WIDTH)
+        for lane in range(count):
+            for i in range(n):
+                for k in range(d):
+                    x[first + lane, i, k] = bx[i, k, lane]
+                    v[first + lane, i, k] = bv[i, k, lane]
+    else:
+        raise ValueError("lane_scratch must have 1 or LANE_WIDTH lanes (new_scratch)")
 
 
 @njit(cache=True)
@@ -614,30 +811,42 @@ def _check_finite_and_slow(x, v, speed_limit):
 
 
 @njit(cache=True)
-def advance_batch(method, x, v, t, ctrl, h, num_substeps, params, walls, scratch,
+def _advance_block_and_check(block, method, x, v, t, ctrl, h, num_substeps, params, walls,
+                             scratch, lane_scratch, speed_limit, contacts, healthy):
+    """``advance_batch`` for one block of envs."""
+    _advance_block(block, method, x, v, t, ctrl, h, num_substeps, params, walls, scratch,
+                   lane_scratch)
+    width = lane_scratch.shape[2]
+    for e in range(block * width, min(block * width + width, x.shape[0])):
+        lane = e - block * width
+        t[e] = lane_scratch[block, _LT, lane]
+        contacts[e] = int(lane_scratch[block, _LCONTACTS, lane])
+        healthy[e] = _check_finite_and_slow(x[e], v[e], speed_limit)
+
+
+@njit(cache=True)
+def advance_batch(method, x, v, t, ctrl, h, num_substeps, params, walls, scratch, lane_scratch,
                   speed_limit,
                   # outputs
                   contacts, healthy):
     """Advance every system of the batch; ``x, v, ctrl`` are (num_envs, n, d), ``t`` (num_envs,).
 
-    ``scratch`` is (num_envs, NUM_SCRATCH_SLOTS, n, d). Writes the wall impacts of each system
-    into ``contacts`` (num_envs,) and into ``healthy`` (num_envs,) whether its state stayed finite
-    with every speed <= ``speed_limit`` (m/s).
+    ``scratch, lane_scratch`` come from ``new_scratch`` (blocks of ``lane_width`` systems).
+    Writes the wall impacts of each system into ``contacts`` (num_envs,) and into ``healthy``
+    (num_envs,) whether its state stayed finite with every speed <= ``speed_limit`` (m/s).
     """
-    for e in range(x.shape[0]):
-        t[e], contacts[e] = advance_system(method, x[e], v[e], t[e], ctrl[e], h, num_substeps,
-                                           params, walls, scratch[e])
-        healthy[e] = _check_finite_and_slow(x[e], v[e], speed_limit)
+    for block in range(lane_scratch.shape[0]):
+        _advance_block_and_check(block, method, x, v, t, ctrl, h, num_substeps, params, walls,
+                                 scratch, lane_scratch, speed_limit, contacts, healthy)
 
 
 @njit(cache=True, parallel=True)
 def advance_batch_parallel(method, x, v, t, ctrl, h, num_substeps, params, walls, scratch,
-                           speed_limit, contacts, healthy):
-    """``advance_batch`` with the batch axis split over threads (systems are independent)."""
-    for e in prange(x.shape[0]):
-        t[e], contacts[e] = advance_system(method, x[e], v[e], t[e], ctrl[e], h, num_substeps,
-                                           params, walls, scratch[e])
-        healthy[e] = _check_finite_and_slow(x[e], v[e], speed_limit)
+                           lane_scratch, speed_limit, contacts, healthy):
+    """``advance_batch`` with the blocks split over threads (systems are independent)."""
+    for block in prange(lane_scratch.shape[0]):
+        _advance_block_and_check(block, method, x, v, t, ctrl, h, num_substeps, params, walls,
+                                 scratch, lane_scratch, speed_limit, contacts, healthy)
 
 
 @njit(cache=True)
@@ -683,15 +892,22 @@ def batch_energy(x, v, params, out):
 
 
 def new_scratch(num_envs: int, num_particles: int, dim: int,
-                slots: int = NUM_SCRATCH_SLOTS) -> np.ndarray:
-    """Workspace for ``advance_batch``: (num_envs, slots, n, d) float64, allocated once.
+                slots: int = NUM_SCRATCH_SLOTS, lanes: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Workspace for ``advance_batch``, allocated once: (scratch, lane_scratch).
 
-    ``slots`` >= NUM_SCRATCH_SLOTS; ``scratch_slots(method, spring_ij, dim)`` gives what a model
-    and integrator need (more only for implicit_euler on a spring graph that is not a chain).
+    ``scratch`` is (num_blocks, slots + GATHER_SLOTS, n, d, lanes) and ``lane_scratch``
+    (num_blocks, NUM_LANE_SLOTS, lanes) float64, with num_blocks = ceil(num_envs / lanes).
+    ``lanes`` is ``lane_width(num_envs, method)``; ``slots`` >= NUM_SCRATCH_SLOTS, and
+    ``scratch_slots(method, spring_ij, dim)`` gives what a model and integrator need (more only
+    for implicit_euler on a spring graph that is not a chain).
     """
     if slots < NUM_SCRATCH_SLOTS:
         raise ValueError(f"slots must be >= {NUM_SCRATCH_SLOTS}, got {slots}")
-    return np.zeros((num_envs, slots, num_particles, dim))
+    if lanes not in (1, LANE_WIDTH):
+        raise ValueError(f"lanes must be 1 or LANE_WIDTH = {LANE_WIDTH}, got {lanes}")
+    blocks = -(-num_envs // lanes)
+    return (np.zeros((blocks, slots + GATHER_SLOTS, num_particles, dim, lanes)),
+            np.zeros((blocks, NUM_LANE_SLOTS, lanes)))
 
 
 # --- the env step: action -> control -> physics -> divergence guard -> energy ----------------
@@ -700,80 +916,92 @@ def new_scratch(num_envs: int, num_particles: int, dim: int,
 # numba's cache only notices changes to a function's own file.
 
 @njit(cache=True)
-def _control_and_advance_guarded(
-        e, method, x, v, t, control, action, actuated, max_force, h, num_substeps, params, walls,
-        scratch, speed_limit, energy_slack, x_before, v_before, clipped, contacts, diverged,
-        energy, energy_budget):
-    """Env e of ``control_and_advance_batch``."""
-    n, d = x.shape[1], x.shape[2]
-    # control force on each actuated particle: max_force * clip(action, -1, 1)
-    for j in range(actuated.shape[0]):
-        for k in range(d):
-            a = min(1.0, max(-1.0, action[e, j * d + k]))
-            clipped[e, j * d + k] = a
-            control[e, actuated[j], k] = max_force * a
-    x_before[e] = x[e]
-    v_before[e] = v[e]
-    t_end, contacts[e] = advance_system(method, x[e], v[e], t[e], control[e], h,
-                                                num_substeps, params, walls, scratch[e])
-    healthy = _check_finite_and_slow(x[e], v[e], speed_limit)
-    if healthy:
-        batch_energy(x[e:e + 1], v[e:e + 1], params, energy[e:e + 1])
-        # Energy budget: only the control force can add energy (gravity and springs conserve
-        # it; drag, damping and walls dissipate), so E(t) <= E(reset) + W_control. The control
-        # is constant over the step: W = sum_i F_i . (x_i(t + dt) - x_i(t)).
-        work = 0.0
+def _step_block(
+        block, method, x, v, t, control, action, actuated, max_force, h, num_substeps, params,
+        walls, scratch, lane_scratch, speed_limit, energy_slack, x_before, v_before, clipped,
+        contacts, diverged, energy, energy_budget):
+    """The envs of block ``block`` in ``control_and_advance_batch``."""
+    num_envs, n, d = x.shape
+    width = lane_scratch.shape[2]
+    first = block * width
+    last = min(first + width, num_envs)
+    for e in range(first, last):
+        # control force on each actuated particle: max_force * clip(action, -1, 1)
+        for j in range(actuated.shape[0]):
+            for k in range(d):
+                a = min(1.0, max(-1.0, action[e, j * d + k]))
+                clipped[e, j * d + k] = a
+                control[e, actuated[j], k] = max_force * a
         for i in range(n):
             for k in range(d):
-                work += control[e, i, k] * (x[e, i, k] - x_before[e, i, k])
-        budget = energy_budget[e] + work
-        total = energy[e, 0] + energy[e, 1] + energy[e, 2]
-        # "far beyond": more than twice the budget plus a slack for integration error
-        healthy = total <= 2.0 * max(budget, 0.0) + energy_slack
+                x_before[e, i, k] = x[e, i, k]
+                v_before[e, i, k] = v[e, i, k]
+    _advance_block(block, method, x, v, t, control, h, num_substeps, params, walls, scratch,
+                   lane_scratch)
+    for e in range(first, last):
+        t_end = lane_scratch[block, _LT, e - first]
+        contacts[e] = int(lane_scratch[block, _LCONTACTS, e - first])
+        healthy = _check_finite_and_slow(x[e], v[e], speed_limit)
         if healthy:
-            energy_budget[e] = budget
-    if healthy:
-        t[e] = t_end
-    else:
-        # never hand a non-finite or runaway state to the user: restore the step's start
-        x[e] = x_before[e]
-        v[e] = v_before[e]
-        contacts[e] = 0  # the rolled-back step had no impacts
-        batch_energy(x[e:e + 1], v[e:e + 1], params, energy[e:e + 1])
-    diverged[e] = not healthy
+            batch_energy(x[e:e + 1], v[e:e + 1], params, energy[e:e + 1])
+            # Energy budget: only the control force can add energy (gravity and springs conserve
+            # it; drag, damping and walls dissipate), so E(t) <= E(reset) + W_control. The
+            # control is constant over the step: W = sum_i F_i . (x_i(t + dt) - x_i(t)).
+            work = 0.0
+            for i in range(n):
+                for k in range(d):
+                    work += control[e, i, k] * (x[e, i, k] - x_before[e, i, k])
+            budget = energy_budget[e] + work
+            total = energy[e, 0] + energy[e, 1] + energy[e, 2]
+            # "far beyond": more than twice the budget plus a slack for integration error
+            healthy = total <= 2.0 * max(budget, 0.0) + energy_slack
+            if healthy:
+                energy_budget[e] = budget
+        if healthy:
+            t[e] = t_end
+        else:
+            # never hand a non-finite or runaway state to the user: restore the step's start
+            for i in range(n):
+                for k in range(d):
+                    x[e, i, k] = x_before[e, i, k]
+                    v[e, i, k] = v_before[e, i, k]
+            contacts[e] = 0  # the rolled-back step had no impacts
+            batch_energy(x[e:e + 1], v[e:e + 1], params, energy[e:e + 1])
+        diverged[e] = not healthy
 
 
 @njit(cache=True)
 def control_and_advance_batch(
         method, x, v, t, control, action, actuated, max_force, h, num_substeps, params, walls,
-        scratch, speed_limit, energy_slack,
+        scratch, lane_scratch, speed_limit, energy_slack,
         # outputs and state kept between calls
         x_before, v_before, clipped, contacts, diverged, energy, energy_budget):
     """Step every env of the batch; arrays lead with the batch axis (``envs.batch.ChainBatch``).
 
     Inputs: ``action`` (num_envs, n_actuated * d) raw actions (finite, checked by the caller),
     ``actuated`` (n_actuated,) particle indices, ``max_force`` N, ``speed_limit`` m/s,
-    ``energy_slack`` J. Outputs: ``clipped`` actions, ``contacts`` (num_envs,), ``diverged``
-    (num_envs,), ``energy`` (num_envs, 3) J; ``energy_budget`` (num_envs,) J is updated in place.
+    ``energy_slack`` J; ``scratch, lane_scratch`` from ``new_scratch``. Outputs: ``clipped``
+    actions, ``contacts`` (num_envs,), ``diverged`` (num_envs,), ``energy`` (num_envs, 3) J;
+    ``energy_budget`` (num_envs,) J is updated in place.
     A system is diverged when its state is non-finite, a speed exceeds ``speed_limit``, or its
     energy exceeds twice its budget plus ``energy_slack``.
     """
-    for e in range(x.shape[0]):
-        _control_and_advance_guarded(
-            e, method, x, v, t, control, action, actuated, max_force, h, num_substeps, params,
-            walls, scratch, speed_limit, energy_slack, x_before, v_before, clipped, contacts,
-            diverged, energy, energy_budget)
+    for block in range(lane_scratch.shape[0]):
+        _step_block(
+            block, method, x, v, t, control, action, actuated, max_force, h, num_substeps,
+            params, walls, scratch, lane_scratch, speed_limit, energy_slack, x_before, v_before,
+            clipped, contacts, diverged, energy, energy_budget)
 
 
 @njit(cache=True, parallel=True)
 def control_and_advance_batch_parallel(
         method, x, v, t, control, action, actuated, max_force, h, num_substeps, params, walls,
-        scratch, speed_limit, energy_slack,
+        scratch, lane_scratch, speed_limit, energy_slack,
         # outputs and state kept between calls
         x_before, v_before, clipped, contacts, diverged, energy, energy_budget):
-    """``control_and_advance_batch`` with the batch axis split over threads."""
-    for e in prange(x.shape[0]):
-        _control_and_advance_guarded(
-            e, method, x, v, t, control, action, actuated, max_force, h, num_substeps, params,
-            walls, scratch, speed_limit, energy_slack, x_before, v_before, clipped, contacts,
-            diverged, energy, energy_budget)
+    """``control_and_advance_batch`` with the blocks split over threads."""
+    for block in prange(lane_scratch.shape[0]):
+        _step_block(
+            block, method, x, v, t, control, action, actuated, max_force, h, num_substeps,
+            params, walls, scratch, lane_scratch, speed_limit, energy_slack, x_before, v_before,
+            clipped, contacts, diverged, energy, energy_budget)

@@ -66,8 +66,10 @@ class ParticleSystem:
         self.v[:] = model.initial_velocity
         self._params = model.kernel_arrays
         self._walls = model.wall_arrays
-        self._scratch = kernels.new_scratch(
-            self.num_envs, n, d, kernels.scratch_slots(self._method, model.spring_ij, d))
+        # the integrator's workspace, for blocks of lane_width systems (see kernels.py, "Lanes")
+        self._scratch, self._lane_scratch = kernels.new_scratch(
+            self.num_envs, n, d, kernels.scratch_slots(self._method, model.spring_ij, d),
+            lanes=kernels.lane_width(self.num_envs, self._method))
         self.contacts = np.zeros(self.num_envs, dtype=np.int64)
         self.healthy = np.ones(self.num_envs, dtype=np.bool_)
         self._force = np.zeros(shape)
@@ -131,8 +133,8 @@ class ParticleSystem:
         """
         advance = kernels.advance_batch_parallel if self.parallel else kernels.advance_batch
         advance(self._method, self.x, self.v, self.t, self.control, h, num_substeps,
-                self._params, self._walls, self._scratch, self.speed_limit, self.contacts,
-                self.healthy)
+                self._params, self._walls, self._scratch, self._lane_scratch, self.speed_limit,
+                self.contacts, self.healthy)
 
     def energy(self) -> np.ndarray:
         """(num_envs, 3) J: kinetic, gravitational (+ attractor) potential, spring potential."""
