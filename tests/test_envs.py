@@ -671,6 +671,21 @@ def test_default_settings_never_flag_divergence(env_id):
         assert not info.get("diverged", False)
 
 
+def test_a_resting_chain_reaches_zero_velocity_not_subnormal_floats():
+    # Drag shrinks a resting chain's sideways velocity by a constant factor every substep; left
+    # alone it would pass through subnormal floats (slow arithmetic) on its way to zero.
+    env = gym.make(REACH)
+    env.reset(seed=0)
+    batch = env.unwrapped.batch
+    zero = np.zeros(env.action_space.shape)
+    tiny = np.finfo(np.float64).tiny  # the smallest normal float64
+    for _ in range(40_000):  # about 20,000 steps take |v| below 1e-200 m/s
+        batch.advance(zero, single=True)
+        v = np.abs(batch.system.v)
+        assert not ((v > 0.0) & (v < tiny)).any()
+    assert (batch.system.v == 0.0).all()  # at rest on the floor, exactly
+
+
 # --- physics against independent references -----------------------------------------------------
 
 def _reference_rollout(p, x0, v0, n_steps):

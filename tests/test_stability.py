@@ -396,7 +396,7 @@ def implicit_matrix(x, v, h, model):
     n, d = x.shape
     scratch = np.zeros((kernels.NUM_SCRATCH_SLOTS, n, d))
     kernels._implicit_rhs_and_springs(x, v, 0.0, np.zeros((n, d)), h, model.kernel_arrays,
-                                      scratch, 1)
+                                      scratch, 1, np.zeros((kernels.NUM_LANE_SLOTS, 1)))
     a = np.zeros((n * d, n * d))
     for i in range(n):
         a[i * d:(i + 1) * d, i * d:(i + 1) * d] = scratch[kernels._IMP_D:kernels._IMP_D + d, i]

@@ -83,7 +83,7 @@ def implicit_step(model, x, v, h, band, t=0.4):
     scratch = np.zeros((slots, n, d))
     x1, v1 = x.copy(), v.copy()
     kernels.implicit_euler_substep(x1, v1, t, np.zeros((n, d)), h, model.kernel_arrays, scratch,
-                                   band)
+                                   band, np.zeros((kernels.NUM_LANE_SLOTS, 1)))
     return x1, v1
 
 

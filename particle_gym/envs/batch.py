@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from gymnasium import spaces
+from numba import njit
 
 from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem, kernels
 from particle_gym.physics import system as physics_system
@@ -29,6 +30,39 @@ from particle_gym.physics.validation import (
 )
 
 RENDER_MODES = ("human", "rgb_array")
+
+# Columns of ``ChainBatch.out`` (num_envs, OUT_TASK + len(task_info_names)), the per-env results
+# of a step, written by the task's compiled scoring function: reward, terminated (0/1), the
+# info entries every chain env has (energy J, wall contacts, diverged 0/1, is_success 0/1), then
+# the task's own info entries.
+OUT_REWARD, OUT_TERMINATED, OUT_ENERGY, OUT_CONTACTS, OUT_DIVERGED, OUT_SUCCESS = range(6)
+OUT_TASK = 6
+
+
+@njit(cache=True)
+def _observe_chain(e, x, v, obs) -> int:
+    """Row e of ``obs``: positions, then velocities, particle-major; returns the next column."""
+    n, d = x.shape[1], x.shape[2]
+    j = 0
+    for i in range(n):
+        for k in range(d):
+            obs[e, j] = x[e, i, k]
+            obs[e, n * d + j] = v[e, i, k]
+            j += 1
+    return 2 * n * d
+
+
+@njit(cache=True)
+def _score_chain(e, action, ctrl_cost_weight, contacts, diverged, energy, out) -> float:
+    """The columns of ``out`` row e every chain env has; returns the control reward
+    -ctrl_cost_weight * sum(action**2) of the clipped action."""
+    squares = 0.0
+    for j in range(action.shape[1]):
+        squares += action[e, j] * action[e, j]
+    out[e, OUT_ENERGY] = energy[e, 0] + energy[e, 1] + energy[e, 2]
+    out[e, OUT_CONTACTS] = contacts[e]
+    out[e, OUT_DIVERGED] = diverged[e]
+    return -ctrl_cost_weight * squares
 
 
 class InvalidArgumentError(ValueError, TypeError):
@@ -176,11 +210,15 @@ class ChainBatch:
         # (a faster state is diverged and is never returned).
         low, high = self._observation_bounds()
         self.single_observation_space = spaces.Box(low, high, dtype=np.float64)
+        # outputs of a step, rewritten in place by every step (and obs by every reset)
+        self.obs = np.zeros((num_envs, len(low)))
+        self.out = np.zeros((num_envs, OUT_TASK + len(self.task_info_names)))
         # step buffers, allocated once
         self._action_shape = (num_envs, self.action_dim)
         self._x_before = np.empty_like(self.system.x)
         self._v_before = np.empty_like(self.system.v)
-        self.last_action = np.zeros(self._action_shape)
+        self._action = np.zeros(self._action_shape)  # the raw action of the step, float64
+        self.last_action = np.zeros(self._action_shape)  # ... clipped to [-1, 1]
         self._contacts = np.zeros(num_envs, dtype=np.int64)
         self._diverged = np.zeros(num_envs, dtype=np.bool_)
         self._energy = np.zeros((num_envs, 3))
@@ -188,7 +226,7 @@ class ChainBatch:
         self.energy_slack = self._energy_slack()
         # read at construction, so a changed physics.system.PARALLEL_MIN_ENVS takes effect
         self._parallel = num_envs >= physics_system.PARALLEL_MIN_ENVS
-        self._step_kernel = self._pick_step_kernel()
+        self._step_call = self._score_call = None  # bound at the first step (_bind_kernels)
 
     # --- limits ----------
 
@@ -205,20 +243,32 @@ class ChainBatch:
                  + 2 * p.spring_stiffness * diag / p.particle_mass)
         return 10.0 * math.sqrt(2.0 * a_max * diag) + 1.0
 
-    def _pick_step_kernel(self):
-        if self._parallel:
-            return kernels.control_and_advance_batch_parallel
-        return kernels.control_and_advance_batch
+    def _bind_kernels(self) -> None:
+        """The two compiled calls of a step with their arguments, bound at the first step.
+
+        Every argument is an array this batch owns and updates in place, or a constant, so the
+        argument tuples are built once and the compiled functions are looked up for their types
+        once (``kernels.compiled_entry``), not on every step.
+        """
+        p = self.params
+        sys = self.system
+        step = (kernels.control_and_advance_batch_parallel if self._parallel
+                else kernels.control_and_advance_batch)
+        self._step_args = (
+            sys._method, sys.x, sys.v, sys.t, sys.control, self._action, self.actuated_index,
+            p.max_force, self.h, self.substeps, sys._params, sys._walls, sys._scratch,
+            sys._lane_scratch, self.speed_limit, self.energy_slack, self._x_before,
+            self._v_before, self.last_action, self._contacts, self._diverged, self._energy,
+            self.energy_budget)
+        score, self._score_args = self._score_call_arguments()
+        self._step_call = kernels.compiled_entry(step, self._step_args)
+        self._score_call = kernels.compiled_entry(score, self._score_args)
 
     def __getstate__(self):
-        # numba dispatchers pickle as code and would recompile without the cache: drop and re-pick
+        # compiled entry points do not pickle: drop them, the next step binds them again
         state = self.__dict__.copy()
-        del state["_step_kernel"]
+        state["_step_call"] = state["_score_call"] = None
         return state
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-        self._step_kernel = self._pick_step_kernel()
 
     def _energy_slack(self) -> float:
         """J: allowance over the energy budget for integration error. The work of lifting the
@@ -246,11 +296,15 @@ class ChainBatch:
     def _reset_task(self, env_index: int, rng: np.random.Generator, options: dict | None):
         """Draw the task state (e.g. a target) of one env after its chain was reset."""
 
-    def _task_observation(self) -> np.ndarray:
-        return np.zeros((self.num_envs, 0))
+    task_info_names: tuple[str, ...] = ()  # the task's own info entries (columns of ``out``)
 
-    def _reward(self, action: np.ndarray):
-        """Return (reward (num_envs,), terminated (num_envs,), info dict of (num_envs,) arrays)."""
+    def _observe(self) -> None:
+        """Write the observation of every env into ``self.obs``."""
+        raise NotImplementedError
+
+    def _score_call_arguments(self) -> tuple:
+        """(compiled function, its arguments) that write ``self.obs`` and the rows of
+        ``self.out`` after a step."""
         raise NotImplementedError
 
     # --- the batch API used by both envs ----------
@@ -285,52 +339,65 @@ class ChainBatch:
         kernels.batch_energy(sys.x[i:i + 1], sys.v[i:i + 1], sys._params, self._energy[i:i + 1])
         self.energy_budget[i] = self._energy[i].sum()
 
-    def check_action(self, action, single: bool = False) -> np.ndarray:
-        """``action`` as a (num_envs, action_dim) float64 array (clipping happens in the step).
+    def advance(self, action, single: bool = False) -> None:
+        """Apply ``action`` (num_envs, action_dim), clipped to [-1, 1], advance ctrl_dt, and
+        score: the results are left in ``self.obs`` and ``self.out`` (see ``OUT_*``).
 
         ``single``: the action of a single env, shape (action_dim,), for a batch of one.
-        Raises ``ValueError`` on a wrong shape or a non-finite entry; nothing is changed then.
+        A wrong shape or a non-finite entry raises ``ValueError`` and changes nothing.
+        Two compiled calls. ``physics.kernels.control_and_advance_batch`` refuses a non-finite
+        action, maps the action to control forces, runs the integrator with collisions, and puts
+        a system that turned non-finite, too fast or too energetic back to its state before the
+        step, reporting it ``diverged`` (and terminated). The task's scoring function writes
+        observation, reward and info.
         """
-        a = np.asarray(action, dtype=np.float64)
+        a = action if isinstance(action, np.ndarray) else np.asarray(action, dtype=np.float64)
         want = (self.action_dim,) if single else self._action_shape
         if a.shape != want:
             raise ValueError(f"action must have shape {want}, got shape {a.shape}")
         if single:
-            a = a.reshape(self._action_shape)
-        if not np.isfinite(a).all():
+            self._action[0] = a  # a copy, cast to float64, into the buffer the kernel reads
+        else:
+            self._action[...] = a
+        if self._step_call is None:
+            self._bind_kernels()
+        if not self._step_call(*self._step_args):
             raise ValueError(f"action must be finite, got {action!r}")
-        return a
+        self._score_call(*self._score_args)
 
     def step(self, action: np.ndarray):
-        """Apply ``action`` (num_envs, action_dim), clipped to [-1, 1], advance ctrl_dt, score.
+        """``advance``, then (obs, reward, terminated, info) as new arrays leading with the batch
+        axis; info holds ``energy``, ``n_contacts``, ``diverged``, ``is_success`` and the task's
+        ``task_info_names``."""
+        self.advance(action)
+        out = self.out
+        info = {name: out[:, OUT_TASK + j].copy() for j, name in enumerate(self.task_info_names)}
+        info["is_success"] = out[:, OUT_SUCCESS] > 0.0
+        info["energy"] = out[:, OUT_ENERGY].copy()
+        info["n_contacts"] = out[:, OUT_CONTACTS].astype(np.int64)
+        info["diverged"] = out[:, OUT_DIVERGED] > 0.0
+        return self.obs.copy(), out[:, OUT_REWARD].copy(), out[:, OUT_TERMINATED] > 0.0, info
 
-        One compiled call (``physics.kernels.control_and_advance_batch``) maps the action to
-        control forces, runs the integrator with collisions, and puts a system that turned
-        non-finite, too fast or too energetic back to its state before the step, reporting it
-        ``diverged`` (and terminated).
-        Returns (obs, reward, terminated, info), each leading with the batch axis.
-        """
-        p = self.params
-        sys = self.system
-        self._step_kernel(sys._method, sys.x, sys.v, sys.t, sys.control, action,
-                          self.actuated_index, p.max_force, self.h, self.substeps, sys._params,
-                          sys._walls, sys._scratch, sys._lane_scratch, self.speed_limit,
-                          self.energy_slack,
-                          self._x_before, self._v_before, self.last_action, self._contacts,
-                          self._diverged, self._energy, self.energy_budget)
-        reward, terminated, info = self._reward(self.last_action)
-        diverged = self._diverged.copy()
-        info["energy"] = self._energy.sum(axis=1)
-        info["n_contacts"] = self._contacts.copy()
-        info["diverged"] = diverged
-        return self.observe(), reward, terminated | diverged, info
+    def step_single(self, action):
+        """``step`` of a batch of one, as a single env returns it: (obs (obs_dim,), reward float,
+        terminated bool, info of Python scalars). ``action``: (action_dim,)."""
+        self.advance(action, single=True)
+        row = self.out[0].tolist()
+        return self.obs[0].copy(), row[OUT_REWARD], row[OUT_TERMINATED] > 0.0, self._info(row)
+
+    def _info(self, row: list) -> dict:
+        """The info dict of a single env from its row of ``out`` (as a list)."""
+        info = dict(zip(self.task_info_names, row[OUT_TASK:], strict=True))
+        info["is_success"] = row[OUT_SUCCESS] > 0.0
+        info["energy"] = row[OUT_ENERGY]
+        info["n_contacts"] = int(row[OUT_CONTACTS])
+        info["diverged"] = row[OUT_DIVERGED] > 0.0
+        return info
 
     def observe(self) -> np.ndarray:
-        """(num_envs, obs_dim): positions, velocities, then the task's entries."""
-        b = self.num_envs
-        sys = self.system
-        return np.concatenate(
-            [sys.x.reshape(b, -1), sys.v.reshape(b, -1), self._task_observation()], axis=1)
+        """(num_envs, obs_dim), a new array: positions, velocities, then the task's entries."""
+        self._observe()
+        return self.obs.copy()
 
     def reset_info(self) -> dict:
         """Info of a reset: ``energy`` (J) and the ``substeps`` per step in use."""
@@ -409,25 +476,67 @@ class ReachBatch(ChainBatch):
         size = np.array(self.params.box_size)
         return (np.concatenate([self.box_lower, -size]), np.concatenate([self.box_upper, size]))
 
-    def _tail_offset(self):
-        return self.target - self.system.x[:, -1, :]
+    task_info_names = ("distance", "reward_distance", "reward_ctrl")
 
-    def _task_observation(self):
-        return np.concatenate([self.target, self._tail_offset()], axis=1)
+    def _info(self, row):
+        # ChainBatch._info, written out for speed (a dict display; a single env's every step)
+        return {"distance": row[OUT_TASK], "reward_distance": row[OUT_TASK + 1],
+                "reward_ctrl": row[OUT_TASK + 2], "is_success": row[OUT_SUCCESS] > 0.0,
+                "energy": row[OUT_ENERGY], "n_contacts": int(row[OUT_CONTACTS]),
+                "diverged": row[OUT_DIVERGED] > 0.0}
 
-    def _reward(self, action):
+    def _observe(self):
+        _reach_observe(self.system.x, self.system.v, self.target, self.obs)
+
+    def _score_call_arguments(self):
         p = self.params
-        distance = self.distance()
-        reward_distance = -distance
-        reward_ctrl = -p.ctrl_cost_weight * (action ** 2).sum(axis=1)
-        success = distance < p.success_radius
-        info = {"distance": distance, "is_success": success,
-                "reward_distance": reward_distance, "reward_ctrl": reward_ctrl}
-        return reward_distance + reward_ctrl, success, info
+        return _reach_score, (self.system.x, self.system.v, self.target, self.last_action,
+                              p.ctrl_cost_weight, p.success_radius, self._contacts,
+                              self._diverged, self._energy, self.obs, self.out)
 
     def distance(self):
-        """(num_envs,) m, tail-to-target distance."""
-        return np.sqrt((self._tail_offset() ** 2).sum(axis=1))
+        """(num_envs,) m, tail-to-target distance (as of the last step or reset)."""
+        self._observe()
+        n, d = self.params.n_particles, self.params.dim
+        return np.sqrt((self.obs[:, 2 * n * d + d:] ** 2).sum(axis=1))
+
+
+@njit(cache=True)
+def _reach_observe_env(e, x, v, target, obs) -> float:
+    """Row e of the ChainReach observation: x, v, target, target - x_tail; returns the
+    tail-to-target distance |target - x_tail| (m)."""
+    d = x.shape[2]
+    j = _observe_chain(e, x, v, obs)
+    distance2 = 0.0
+    for k in range(d):
+        offset = target[e, k] - x[e, x.shape[1] - 1, k]
+        obs[e, j + k] = target[e, k]
+        obs[e, j + d + k] = offset
+        distance2 += offset * offset
+    return math.sqrt(distance2)
+
+
+@njit(cache=True)
+def _reach_observe(x, v, target, obs):
+    for e in range(x.shape[0]):
+        _reach_observe_env(e, x, v, target, obs)
+
+
+@njit(cache=True)
+def _reach_score(x, v, target, action, ctrl_cost_weight, success_radius, contacts, diverged,
+                 energy, obs, out):
+    """ChainReach after a step: reward = -distance - ctrl_cost_weight * sum(action**2);
+    success (and terminated) when distance < success_radius; terminated also when diverged."""
+    for e in range(x.shape[0]):
+        distance = _reach_observe_env(e, x, v, target, obs)
+        reward_ctrl = _score_chain(e, action, ctrl_cost_weight, contacts, diverged, energy, out)
+        success = distance < success_radius
+        out[e, OUT_REWARD] = -distance + reward_ctrl
+        out[e, OUT_TERMINATED] = success or diverged[e]
+        out[e, OUT_SUCCESS] = success
+        out[e, OUT_TASK] = distance
+        out[e, OUT_TASK + 1] = -distance
+        out[e, OUT_TASK + 2] = reward_ctrl
 
 
 @dataclass(frozen=True)
@@ -476,24 +585,62 @@ class BounceBatch(ChainBatch):
         w = self.mass_fraction[None, :, None]
         return (w * self.system.x).sum(axis=1), (w * self.system.v).sum(axis=1)
 
-    def apex_height(self):
-        """Height (m) the centre of mass would reach in free flight: y + max(v_y, 0)^2 / (2 g)."""
-        (x, v), g = self.com(), self.params.gravity
-        rise = np.maximum(v[:, 1], 0.0) ** 2 / (2.0 * g) if g > 0 else 0.0
-        return x[:, 1] + rise
+    task_info_names = ("height", "apex_height", "reward_height", "reward_ctrl")
 
-    def _task_observation(self):
-        x, v = self.com()
-        return np.stack([x[:, 1], v[:, 1],
-                         np.full(self.num_envs, self.params.target_height)], axis=1)
+    def _observe(self):
+        _bounce_observe(self.system.x, self.system.v, self.mass_fraction,
+                        self.params.target_height, self.obs)
 
-    def _reward(self, action):
+    def _score_call_arguments(self):
         p = self.params
-        x, _ = self.com()
-        apex = np.minimum(self.apex_height(), p.box_size[1])
-        reward_height = apex / p.target_height
-        reward_ctrl = -p.ctrl_cost_weight * (action ** 2).sum(axis=1)
-        self.reached |= x[:, 1] >= p.target_height
-        info = {"height": x[:, 1], "apex_height": apex, "is_success": self.reached.copy(),
-                "reward_height": reward_height, "reward_ctrl": reward_ctrl}
-        return reward_height + reward_ctrl, np.zeros(self.num_envs, dtype=np.bool_), info
+        return _bounce_score, (self.system.x, self.system.v, self.mass_fraction,
+                               p.target_height, p.box_size[1], p.gravity, self.last_action,
+                               p.ctrl_cost_weight, self._contacts, self._diverged, self._energy,
+                               self.reached, self.obs, self.out)
+
+
+@njit(cache=True)
+def _bounce_observe_env(e, x, v, mass_fraction, target_height, obs):
+    """Row e of the ChainBounce observation: x, v, then the centre of mass's height y (m) and
+    vertical velocity v_y (m/s), and target_height; returns (y, v_y)."""
+    j = _observe_chain(e, x, v, obs)
+    y = 0.0
+    vy = 0.0
+    for i in range(x.shape[1]):
+        y += mass_fraction[i] * x[e, i, 1]
+        vy += mass_fraction[i] * v[e, i, 1]
+    obs[e, j] = y
+    obs[e, j + 1] = vy
+    obs[e, j + 2] = target_height
+    return y, vy
+
+
+@njit(cache=True)
+def _bounce_observe(x, v, mass_fraction, target_height, obs):
+    for e in range(x.shape[0]):
+        _bounce_observe_env(e, x, v, mass_fraction, target_height, obs)
+
+
+@njit(cache=True)
+def _bounce_score(x, v, mass_fraction, target_height, box_height, gravity, action,
+                  ctrl_cost_weight, contacts, diverged, energy, reached, obs, out):
+    """ChainBounce after a step: reward = min(apex, box_height) / target_height
+    - ctrl_cost_weight * sum(action**2), with apex = y + max(v_y, 0)^2 / (2 g) the height the
+    centre of mass would reach in free flight; success once y >= target_height in the episode
+    (``reached``); terminated only when diverged."""
+    for e in range(x.shape[0]):
+        y, vy = _bounce_observe_env(e, x, v, mass_fraction, target_height, obs)
+        apex = y
+        if gravity > 0.0:
+            apex += max(vy, 0.0) ** 2 / (2.0 * gravity)
+        apex = min(apex, box_height)
+        reward_height = apex / target_height
+        reward_ctrl = _score_chain(e, action, ctrl_cost_weight, contacts, diverged, energy, out)
+        reached[e] = reached[e] or y >= target_height
+        out[e, OUT_REWARD] = reward_height + reward_ctrl
+        out[e, OUT_TERMINATED] = diverged[e]
+        out[e, OUT_SUCCESS] = reached[e]
+        out[e, OUT_TASK] = y
+        out[e, OUT_TASK + 1] = apex
+        out[e, OUT_TASK + 2] = reward_height
+        out[e, OUT_TASK + 3] = reward_ctrl

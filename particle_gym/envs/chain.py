@@ -54,10 +54,10 @@ class ChainEnv(gym.Env):
         return self.batch.observe()[0], first(self.batch.reset_info())
 
     def step(self, action):
-        obs, reward, terminated, info = self.batch.step(self.batch.check_action(action, single=True))
+        obs, reward, terminated, info = self.batch.step_single(action)
         if self.render_mode == "human":
             self.render()
-        return obs[0], float(reward[0]), bool(terminated[0]), False, first(info)
+        return obs, reward, terminated, False, info
 
     def get_state(self) -> tuple[np.ndarray, np.ndarray]:
         """Copies of (x, v), each (n_particles, dim) float64, m and m/s."""

@@ -140,8 +140,7 @@ class ChainVectorEnv(VectorEnv):
     def step(self, actions):
         if not self._rngs:
             raise gym.error.ResetNeeded("call reset() before step()")
-        action = self.batch.check_action(actions)
-        obs, reward, terminated, info = self.batch.step(action)
+        obs, reward, terminated, info = self.batch.step(actions)
         self._elapsed += 1
         truncated = (self._elapsed >= self.max_episode_steps) if self.max_episode_steps else (
             np.zeros(self.num_envs, dtype=np.bool_))

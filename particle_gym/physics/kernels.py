@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 from numba import literally, njit, prange
 
@@ -377,7 +378,7 @@ def _spring_band(spring_ij):
 
 
 @njit(cache=True)
-def _implicit_rhs_and_springs(x, v, t, ctrl, h, params, scratch, band):
+def _implicit_rhs_and_springs(x, v, t, ctrl, h, params, scratch, band, lanes):
     """Fill rhs = h (f0 + h df/dx v0) and the matrix A = M - h df/dv - h^2 df/dx.
 
     Spring s between a and b, l = x_a - x_b, L = |l|, u = l/L (df_a/dx_a = -K_s, df_a/dv_a = -C_s):
@@ -388,16 +389,19 @@ def _implicit_rhs_and_springs(x, v, t, ctrl, h, params, scratch, band):
     (a, b), (b, a). A spring shorter than SPRING_MIN_LENGTH adds nothing (as in the force).
     Drag adds h k_drag I to every diagonal block. ``band`` <= 1: block-tridiagonal storage,
     else the lower band of half-bandwidth p = d (band + 1) - 1 from slot _IMP_BAND.
+    ``lanes``: (NUM_LANE_SLOTS, 1) workspace (the system as one lane for the force kernels).
     """
     (mass, _inv_mass, _gravity, drag, spring_ij, rest, ks, kd,
      _ac, _as, _ae, _wb, _wa, _ww, _wp) = params
     n, d = x.shape
-    x3 = x.reshape((n, d, 1))  # one lane, for spring_geometry
+    x3 = x.reshape((n, d, 1))  # the system as one lane, for the force kernels
     v3 = v.reshape((n, d, 1))
-    geometry = np.empty((2, 1))
+    tmp = lanes[_LTMP:_LTMP + 3]
     f = scratch[_F]
     rhs = scratch[_IMP_RHS]
-    accumulate_forces(x, v, t, ctrl, params, f)
+    lanes[_LT_STAGE, 0] = t
+    lane_forces(x3, v3, lanes[_LT_STAGE], ctrl.reshape((n, d, 1)), params, f.reshape((n, d, 1)),
+                tmp, 1)
     c_drag = 0.0
     for q in range(drag.shape[0]):
         c_drag += drag[q]
@@ -425,9 +429,9 @@ def _implicit_rhs_and_springs(x, v, t, ctrl, h, params, scratch, band):
     for s in range(spring_ij.shape[0]):
         a = spring_ij[s, 0]
         b = spring_ij[s, 1]
-        spring_geometry(x3, v3, a, b, geometry[0], geometry[1], 1)
-        length2 = geometry[0, 0]
-        ldv = geometry[1, 0]
+        spring_geometry(x3, v3, a, b, tmp[0], tmp[1], 1)
+        length2 = tmp[0, 0]
+        ldv = tmp[1, 0]
         length = math.sqrt(length2)
         if length <= SPRING_MIN_LENGTH:
             continue
@@ -554,7 +558,7 @@ def _solve_banded_cholesky(scratch, n, d, band):
 
 
 @njit(cache=True)
-def implicit_euler_substep(x, v, t, ctrl, h, params, scratch, band):
+def implicit_euler_substep(x, v, t, ctrl, h, params, scratch, band, lanes):
     """One linearised backward-Euler substep (Baraff & Witkin 1998, eq. 6), in place on x, v.
 
     (M - h df/dv - h^2 df/dx) dv = h (f0 + h df/dx v0);  v <- v0 + dv;  x <- x0 + h v.
@@ -565,7 +569,7 @@ def implicit_euler_substep(x, v, t, ctrl, h, params, scratch, band):
     positive definite for every state, so the solve never fails and no step size is unstable.
     """
     n, d = x.shape
-    _implicit_rhs_and_springs(x, v, t, ctrl, h, params, scratch, band)
+    _implicit_rhs_and_springs(x, v, t, ctrl, h, params, scratch, band, lanes)
     if band <= 1:
         _solve_block_tridiagonal(scratch, n, d)
     else:
@@ -699,8 +703,9 @@ def _advance_lanes(method, x, v, ctrl, h, num_substeps, params, walls, scratch, 
 
 
 @njit(cache=True)
-def _advance_implicit(x, v, t, ctrl, h, num_substeps, params, walls, scratch):
-    """``advance_system`` for implicit_euler: one system, x, v (n, d), scratch (slots, n, d)."""
+def _advance_implicit(x, v, t, ctrl, h, num_substeps, params, walls, scratch, lanes):
+    """``advance_system`` for implicit_euler: one system, x, v (n, d), scratch (slots, n, d),
+    lanes (NUM_LANE_SLOTS, 1) workspace whose ``_LCONTACTS`` entry gets the contacts added."""
     n, d = x.shape
     # the structure of the matrix is decided once per call, not per substep
     band = _spring_band(params[4])
@@ -708,12 +713,11 @@ def _advance_implicit(x, v, t, ctrl, h, num_substeps, params, walls, scratch):
         raise ValueError("scratch too small for implicit_euler on a non-chain spring graph: "
                          "allocate it with new_scratch(..., slots=scratch_slots(...))")
     v_start = scratch[_V_START]
-    lanes = np.zeros((NUM_LANE_SLOTS, 1))
     for _ in range(num_substeps):
         for i in range(n):
             for k in range(d):
                 v_start[i, k] = v[i, k]
-        implicit_euler_substep(x, v, t, ctrl, h, params, scratch, band)
+        implicit_euler_substep(x, v, t, ctrl, h, params, scratch, band, lanes)
         t += h
         collide_substep(x.reshape((n, d, 1)), v.reshape((n, d, 1)), v_start.reshape((n, d, 1)),
                         h, walls, lanes[_LCONTACTS], lanes[_LTMP:_LTMP + 3], 1)
@@ -731,9 +735,9 @@ def advance_system(method, x, v, t, ctrl, h, num_substeps, params, walls, scratc
     Returns (new time, number of wall contacts).
     """
     n, d = x.shape
-    if method == IMPLICIT_EULER:
-        return _advance_implicit(x, v, t, ctrl, h, num_substeps, params, walls, scratch)
     lanes = np.zeros((NUM_LANE_SLOTS, 1))
+    if method == IMPLICIT_EULER:
+        return _advance_implicit(x, v, t, ctrl, h, num_substeps, params, walls, scratch, lanes)
     lanes[_LT, 0] = t
     _advance_lanes(method, x.reshape((n, d, 1)), v.reshape((n, d, 1)), ctrl.reshape((n, d, 1)),
                    h, num_substeps, params, walls,
@@ -741,7 +745,7 @@ def advance_system(method, x, v, t, ctrl, h, num_substeps, params, walls, scratc
     return lanes[_LT, 0], int(lanes[_LCONTACTS, 0])
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _advance_block(block, method, x, v, t, ctrl, h, num_substeps, params, walls, scratch,
                    lane_scratch):
     """Advance the envs of block ``block`` (envs block * W .. block * W + W - 1 of the batch).
@@ -765,9 +769,8 @@ def _advance_block(block, method, x, v, t, ctrl, h, num_substeps, params, walls,
         slots = blk.shape[0]
         t_end, hits = _advance_implicit(x[first], v[first], t[first], ctrl[first], h,
                                         num_substeps, params, walls,
-                                        blk.reshape((slots, n, d)))
+                                        blk.reshape((slots, n, d)), lanes)
         lanes[_LT, 0] = t_end
-        lanes[_LCONTACTS, 0] = hits
     elif width == 1:  # one env steps in place
         _advance_lanes(method, x[first].reshape((n, d, 1)), v[first].reshape((n, d, 1)),
                        ctrl[first].reshape((n, d, 1)), h, num_substeps, params, walls, blk,
@@ -794,7 +797,7 @@ def _advance_block(block, method, x, v, t, ctrl, h, num_substeps, params, walls,
         raise ValueError("lane_scratch must have 1 or LANE_WIDTH lanes (new_scratch)")
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _check_finite_and_slow(x, v, speed_limit):
     """True if every entry of x, v is finite and every particle's speed is <= speed_limit."""
     n, d = x.shape
@@ -810,7 +813,7 @@ def _check_finite_and_slow(x, v, speed_limit):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _advance_block_and_check(block, method, x, v, t, ctrl, h, num_substeps, params, walls,
                              scratch, lane_scratch, speed_limit, contacts, healthy):
     """``advance_batch`` for one block of envs."""
@@ -856,7 +859,7 @@ def batch_accelerations(x, v, t, ctrl, params, f, a):
         accelerations(x[e], v[e], t[e], ctrl[e], params, f[e], a[e])
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def batch_energy(x, v, params, out):
     """Mechanical energy (J) of each system into ``out`` (num_envs, 3): kinetic, gravitational
     plus attractor potential, spring potential.
@@ -915,7 +918,21 @@ def new_scratch(num_envs: int, num_particles: int, dim: int,
 # physics, dominates a small chain's step). It lives here, beside the kernels it calls, because
 # numba's cache only notices changes to a function's own file.
 
-@njit(cache=True)
+# m/s: velocity components smaller than this are set to zero after an env step (``_step_block``)
+VELOCITY_FLUSH = 1e-200
+
+
+@njit(cache=True, _nrt=False)
+def _all_finite(a):
+    """True if every entry of the 2-d array ``a`` is finite."""
+    for e in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            if not math.isfinite(a[e, j]):
+                return False
+    return True
+
+
+@njit(cache=True, _nrt=False)
 def _step_block(
         block, method, x, v, t, control, action, actuated, max_force, h, num_substeps, params,
         walls, scratch, lane_scratch, speed_limit, energy_slack, x_before, v_before, clipped,
@@ -959,6 +976,13 @@ def _step_block(
                 energy_budget[e] = budget
         if healthy:
             t[e] = t_end
+            # A chain at rest keeps a velocity that drag shrinks geometrically for ever; below
+            # ~1e-308 m/s it would be subnormal, and subnormal arithmetic is many times slower
+            # (measured: a resting chain's step went from 5 to 12 us). Zero is the answer.
+            for i in range(n):
+                for k in range(d):
+                    if abs(v[e, i, k]) < VELOCITY_FLUSH:
+                        v[e, i, k] = 0.0
         else:
             # never hand a non-finite or runaway state to the user: restore the step's start
             for i in range(n):
@@ -978,7 +1002,8 @@ def control_and_advance_batch(
         x_before, v_before, clipped, contacts, diverged, energy, energy_budget):
     """Step every env of the batch; arrays lead with the batch axis (``envs.batch.ChainBatch``).
 
-    Inputs: ``action`` (num_envs, n_actuated * d) raw actions (finite, checked by the caller),
+    Returns False, having changed nothing, if an entry of ``action`` is not finite; else True.
+    Inputs: ``action`` (num_envs, n_actuated * d) raw actions,
     ``actuated`` (n_actuated,) particle indices, ``max_force`` N, ``speed_limit`` m/s,
     ``energy_slack`` J; ``scratch, lane_scratch`` from ``new_scratch``. Outputs: ``clipped``
     actions, ``contacts`` (num_envs,), ``diverged`` (num_envs,), ``energy`` (num_envs, 3) J;
@@ -986,11 +1011,14 @@ def control_and_advance_batch(
     A system is diverged when its state is non-finite, a speed exceeds ``speed_limit``, or its
     energy exceeds twice its budget plus ``energy_slack``.
     """
+    if not _all_finite(action):
+        return False
     for block in range(lane_scratch.shape[0]):
         _step_block(
             block, method, x, v, t, control, action, actuated, max_force, h, num_substeps,
             params, walls, scratch, lane_scratch, speed_limit, energy_slack, x_before, v_before,
             clipped, contacts, diverged, energy, energy_budget)
+    return True
 
 
 @njit(cache=True, parallel=True)
@@ -1000,8 +1028,26 @@ def control_and_advance_batch_parallel(
         # outputs and state kept between calls
         x_before, v_before, clipped, contacts, diverged, energy, energy_budget):
     """``control_and_advance_batch`` with the blocks split over threads."""
+    if not _all_finite(action):
+        return False
     for block in prange(lane_scratch.shape[0]):
         _step_block(
             block, method, x, v, t, control, action, actuated, max_force, h, num_substeps,
             params, walls, scratch, lane_scratch, speed_limit, energy_slack, x_before, v_before,
             clipped, contacts, diverged, energy, energy_budget)
+    return True
+
+
+def compiled_entry(dispatcher, args: tuple):
+    """The compiled function ``dispatcher`` runs for ``args``, to be called with arguments of
+    exactly these types (the same arrays, updated in place, and the same constants).
+
+    A numba dispatcher resolves the types of its arguments on every call: for the env step
+    kernel's 23 arguments (two of them tuples of arrays) that took 1.0 us of a 3.9 us call
+    (docs/benchmarks.md). ``Dispatcher.compile(signature)`` compiles, or loads from the cache, the
+    specialisation for the types of ``args`` and returns its entry point, which skips that step;
+    any other return falls back to the dispatcher itself.
+    """
+    signature = tuple(numba.typeof(a) for a in args)
+    entry = dispatcher.compile(signature)
+    return entry if callable(entry) else dispatcher
