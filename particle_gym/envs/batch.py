@@ -259,9 +259,10 @@ class ChainBatch:
             p.max_force, self.h, self.substeps, sys._params, sys._walls, sys._scratch,
             sys._lane_scratch, self.speed_limit, self.energy_slack, self._x_before,
             self._v_before, self.last_action, self._contacts, self._diverged, self._energy,
-            self.energy_budget)
+            self.energy_budget, sys._lane_width, p.dim)
         score, self._score_args = self._score_call_arguments()
-        self._step_call = kernels.compiled_entry(step, self._step_args)
+        last = len(self._step_args) - 1
+        self._step_call = kernels.compiled_entry(step, self._step_args, (last - 1, last))
         self._score_call = kernels.compiled_entry(score, self._score_args)
 
     def __getstate__(self):

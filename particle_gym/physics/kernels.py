@@ -85,25 +85,22 @@ def lane_width(num_envs: int, method: int) -> int:
     return LANE_WIDTH if method != IMPLICIT_EULER and num_envs >= LANE_WIDTH else 1
 
 
-@njit(**_LANE_FLAGS)
-def spring_geometry(x, v, a, b, length2, ldot_l, width):
-    """|l|^2 (m^2) and l_dot . l (m^2/s) of the spring between particles a and b, l = x_a - x_b,
-    for every lane into ``length2``, ``ldot_l`` (W,); shared by the spring force and the implicit
-    solve's spring Jacobian."""
-    width = literally(width)
-    d = x.shape[1]
-    for lane in range(width):
-        length2[lane] = 0.0
-        ldot_l[lane] = 0.0
-    for k in range(d):
-        for lane in range(width):
-            lk = x[a, k, lane] - x[b, k, lane]
-            length2[lane] += lk * lk
-            ldot_l[lane] += (v[a, k, lane] - v[b, k, lane]) * lk
+@njit(inline="always", **_LANE_FLAGS)
+def spring_geometry(x, v, a, b, lane, dim):
+    """(|l|^2 (m^2), l_dot . l (m^2/s)) of the spring between particles a and b in lane
+    ``lane``, l = x_a - x_b, summed over the ``dim`` axes; shared by the spring force and the
+    implicit solve's spring Jacobian. Inlined, so that a constant ``dim`` unrolls the sum."""
+    length2 = 0.0
+    ldot_l = 0.0
+    for k in range(dim):
+        lk = x[a, k, lane] - x[b, k, lane]
+        length2 += lk * lk
+        ldot_l += (v[a, k, lane] - v[b, k, lane]) * lk
+    return length2, ldot_l
 
 
 @njit(**_LANE_FLAGS)
-def lane_forces(x, v, t, ctrl, params, f, tmp, width):
+def lane_forces(x, v, t, ctrl, params, f, tmp, width, dim):
     """Clear ``f`` (n, d, W) and add every force object's contribution at state (x, v, t).
 
     ``x, v, ctrl, f``: (n, d, W); ``t``: (W,) s; ``tmp``: (>= 3, W) workspace.
@@ -115,7 +112,8 @@ def lane_forces(x, v, t, ctrl, params, f, tmp, width):
     (mass, _inv_mass, gravity, drag, spring_ij, rest, ks, kd,
      att_c, att_s, att_e, wind_base, wind_amp, wind_w, wind_phase) = params
     width = literally(width)
-    n, d = x.shape[0], x.shape[1]
+    d = literally(dim)
+    n = x.shape[0]
     # 1. clear the accumulators; the control force is the first contribution
     for i in range(n):
         for k in range(d):
@@ -133,19 +131,18 @@ def lane_forces(x, v, t, ctrl, params, f, tmp, width):
             for k in range(d):
                 for lane in range(width):
                     f[i, k, lane] -= drag[q] * v[i, k, lane]
-    length2, ldot_l, coef = tmp[0], tmp[1], tmp[2]
     for s in range(spring_ij.shape[0]):
         a = spring_ij[s, 0]
         b = spring_ij[s, 1]
-        spring_geometry(x, v, a, b, length2, ldot_l, width)
         for lane in range(width):
-            length = math.sqrt(length2[lane])
+            length2, ldot_l = spring_geometry(x, v, a, b, lane, d)
+            length = math.sqrt(length2)
             # scalar magnitude over |l|, so that f_a = -coef * l (no force when |l| ~ 0)
-            c = (ks[s] * (length - rest[s]) + kd[s] * ldot_l[lane] / length) / length
-            coef[lane] = c if length > SPRING_MIN_LENGTH else 0.0
-        for k in range(d):
-            for lane in range(width):
-                fk = coef[lane] * (x[a, k, lane] - x[b, k, lane])
+            coef = (ks[s] * (length - rest[s]) + kd[s] * ldot_l / length) / length
+            if not length > SPRING_MIN_LENGTH:
+                coef = 0.0
+            for k in range(d):
+                fk = coef * (x[a, k, lane] - x[b, k, lane])
                 f[a, k, lane] -= fk
                 f[b, k, lane] += fk
     r2, scale = tmp[0], tmp[1]
@@ -173,13 +170,14 @@ def lane_forces(x, v, t, ctrl, params, f, tmp, width):
 
 
 @njit(**_LANE_FLAGS)
-def lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width):
+def lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width, dim):
     """Derivative evaluation for a block: fill ``f`` (forces, N) and ``a = f/m`` (m/s^2),
     all (n, d, W)."""
     width = literally(width)
-    lane_forces(x, v, t, ctrl, params, f, tmp, width)
+    d = literally(dim)
+    lane_forces(x, v, t, ctrl, params, f, tmp, width, dim)
     inv_mass = params[1]
-    n, d = x.shape[0], x.shape[1]
+    n = x.shape[0]
     # 3. gather: dv/dt = f/m (dx/dt = v needs no copy)
     for i in range(n):
         for k in range(d):
@@ -187,21 +185,49 @@ def lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width):
                 a[i, k, lane] = f[i, k, lane] * inv_mass[i]
 
 
+# One system is a block of one lane. These helpers reshape its (n, d) arrays (C-contiguous) to
+# (n, d, 1) and pick the specialisation for its d; ``lanes`` is a (NUM_LANE_SLOTS, 1) workspace.
+
+@njit(cache=True, _nrt=False)
+def _system_accelerations(x, v, t, ctrl, params, f, a, lanes):
+    """``lane_accelerations`` of one system at time t (s): fill f (N) and a = f/m (m/s^2)."""
+    n, d = x.shape
+    lanes[_LT_STAGE, 0] = t
+    tmp = lanes[_LTMP:_LTMP + 3]
+    if d == 2:
+        lane_accelerations(x.reshape((n, 2, 1)), v.reshape((n, 2, 1)), lanes[_LT_STAGE],
+                           ctrl.reshape((n, 2, 1)), params, f.reshape((n, 2, 1)),
+                           a.reshape((n, 2, 1)), tmp, 1, 2)
+    else:
+        lane_accelerations(x.reshape((n, 3, 1)), v.reshape((n, 3, 1)), lanes[_LT_STAGE],
+                           ctrl.reshape((n, 3, 1)), params, f.reshape((n, 3, 1)),
+                           a.reshape((n, 3, 1)), tmp, 1, 3)
+
+
+@njit(cache=True, _nrt=False)
+def _system_collide(x, v, v_start, h, walls, lanes):
+    """``collide_substep`` of one system; its contacts are added to ``lanes[_LCONTACTS, 0]``."""
+    n, d = x.shape
+    tmp = lanes[_LTMP:_LTMP + 3]
+    if d == 2:
+        collide_substep(x.reshape((n, 2, 1)), v.reshape((n, 2, 1)), v_start.reshape((n, 2, 1)),
+                        h, walls, lanes[_LCONTACTS], tmp, 1, 2)
+    else:
+        collide_substep(x.reshape((n, 3, 1)), v.reshape((n, 3, 1)), v_start.reshape((n, 3, 1)),
+                        h, walls, lanes[_LCONTACTS], tmp, 1, 3)
+
+
 @njit(cache=True)
 def accumulate_forces(x, v, t, ctrl, params, f):
-    """``lane_forces`` for one system: x, v, ctrl, f (n, d) C-contiguous, t (s) a number."""
-    n, d = x.shape
-    lane_forces(x.reshape((n, d, 1)), v.reshape((n, d, 1)), np.full(1, t),
-                ctrl.reshape((n, d, 1)), params, f.reshape((n, d, 1)), np.empty((3, 1)), 1)
+    """The forces f (n, d) N on one system at state x, v (n, d) and time t (s)."""
+    _system_accelerations(x, v, t, ctrl, params, f, np.empty_like(f),
+                          np.zeros((NUM_LANE_SLOTS, 1)))
 
 
 @njit(cache=True)
 def accelerations(x, v, t, ctrl, params, f, a):
-    """``lane_accelerations`` for one system: fill ``f`` (N) and ``a = f/m`` (m/s^2), (n, d)."""
-    n, d = x.shape
-    lane_accelerations(x.reshape((n, d, 1)), v.reshape((n, d, 1)), np.full(1, t),
-                       ctrl.reshape((n, d, 1)), params, f.reshape((n, d, 1)),
-                       a.reshape((n, d, 1)), np.empty((3, 1)), 1)
+    """Derivative evaluation for one system: fill ``f`` (N) and ``a = f/m`` (m/s^2), (n, d)."""
+    _system_accelerations(x, v, t, ctrl, params, f, a, np.zeros((NUM_LANE_SLOTS, 1)))
 
 
 @njit(cache=True)
@@ -259,7 +285,7 @@ def _normals_orthogonal_or_parallel(normal):
 
 
 @njit(**_LANE_FLAGS)
-def collide_substep(x, v, v_start, h, walls, contacts, tmp, width):
+def collide_substep(x, v, v_start, h, walls, contacts, tmp, width, dim):
     """Collisions at the end of a substep of ``h`` seconds: ``collide`` with the impact speed
     taken at the wall, a resting-contact rule, and repeated position passes until no particle
     is behind a wall.
@@ -290,34 +316,37 @@ def collide_substep(x, v, v_start, h, walls, contacts, tmp, width):
     pass, the repeated position passes add none.
     """
     width = literally(width)
+    d = literally(dim)
     point, normal, restitution, eps = walls
-    n, d = x.shape[0], x.shape[1]
-    depth, vn, dvn = tmp[0], tmp[1], tmp[2]
+    n = x.shape[0]
+    depth = tmp[0]
     moved = False
     for w in range(normal.shape[0]):
         for i in range(n):
+            # detection for all lanes at once; the response only where a lane is near the wall
             for lane in range(width):
                 depth[lane] = 0.0
-                vn[lane] = 0.0
-                dvn[lane] = 0.0
             for k in range(d):
                 for lane in range(width):
                     depth[lane] += (x[i, k, lane] - point[w, k]) * normal[w, k]
-                    vn[lane] += v[i, k, lane] * normal[w, k]
-                    dvn[lane] += (v[i, k, lane] - v_start[i, k, lane]) * normal[w, k]
             for lane in range(width):
                 if depth[lane] < eps:
-                    if vn[lane] < 0.0:
+                    vn = 0.0
+                    dvn = 0.0
+                    for k in range(d):
+                        vn += v[i, k, lane] * normal[w, k]
+                        dvn += (v[i, k, lane] - v_start[i, k, lane]) * normal[w, k]
+                    if vn < 0.0:
                         # normal speed at the wall: V_N,wall^2 = V_N^2 - 2 a_N D (D < 0 behind it)
-                        wall_speed2 = vn[lane] * vn[lane]
+                        wall_speed2 = vn * vn
                         if depth[lane] < 0.0:
-                            wall_speed2 -= 2.0 * (dvn[lane] / h) * depth[lane]
-                        if wall_speed2 <= 0.0 or vn[lane] >= 3.0 * dvn[lane]:
+                            wall_speed2 -= 2.0 * (dvn / h) * depth[lane]
+                        if wall_speed2 <= 0.0 or vn >= 3.0 * dvn:
                             vn_new = 0.0  # resting contact
                         else:
                             vn_new = restitution[w] * math.sqrt(wall_speed2)  # V' = V_T - k_r V_N
                         for k in range(d):
-                            v[i, k, lane] += (vn_new - vn[lane]) * normal[w, k]
+                            v[i, k, lane] += (vn_new - vn) * normal[w, k]
                         contacts[lane] += 1.0
                     if depth[lane] < 0.0:
                         moved = True
@@ -331,17 +360,18 @@ def collide_substep(x, v, v_start, h, walls, contacts, tmp, width):
             for i in range(n):
                 for lane in range(width):
                     depth[lane] = 0.0
-                    vn[lane] = 0.0
                 for k in range(d):
                     for lane in range(width):
                         depth[lane] += (x[i, k, lane] - point[w, k]) * normal[w, k]
-                        vn[lane] += v[i, k, lane] * normal[w, k]
                 for lane in range(width):
                     if depth[lane] < -PENETRATION_TOLERANCE:
                         penetrating = True
-                        if vn[lane] < 0.0:
+                        vn = 0.0
+                        for k in range(d):
+                            vn += v[i, k, lane] * normal[w, k]
+                        if vn < 0.0:
                             # not counted again: the impacts of this substep were counted above
-                            impulse = (1.0 + restitution[w]) * vn[lane]
+                            impulse = (1.0 + restitution[w]) * vn
                             for k in range(d):
                                 v[i, k, lane] -= impulse * normal[w, k]
                         for k in range(d):
@@ -394,14 +424,9 @@ def _implicit_rhs_and_springs(x, v, t, ctrl, h, params, scratch, band, lanes):
     (mass, _inv_mass, _gravity, drag, spring_ij, rest, ks, kd,
      _ac, _as, _ae, _wb, _wa, _ww, _wp) = params
     n, d = x.shape
-    x3 = x.reshape((n, d, 1))  # the system as one lane, for the force kernels
-    v3 = v.reshape((n, d, 1))
-    tmp = lanes[_LTMP:_LTMP + 3]
     f = scratch[_F]
     rhs = scratch[_IMP_RHS]
-    lanes[_LT_STAGE, 0] = t
-    lane_forces(x3, v3, lanes[_LT_STAGE], ctrl.reshape((n, d, 1)), params, f.reshape((n, d, 1)),
-                tmp, 1)
+    _system_accelerations(x, v, t, ctrl, params, f, scratch[_A], lanes)
     c_drag = 0.0
     for q in range(drag.shape[0]):
         c_drag += drag[q]
@@ -429,9 +454,7 @@ def _implicit_rhs_and_springs(x, v, t, ctrl, h, params, scratch, band, lanes):
     for s in range(spring_ij.shape[0]):
         a = spring_ij[s, 0]
         b = spring_ij[s, 1]
-        spring_geometry(x3, v3, a, b, tmp[0], tmp[1], 1)
-        length2 = tmp[0, 0]
-        ldv = tmp[1, 0]
+        length2, ldv = spring_geometry(x.reshape((n, d, 1)), v.reshape((n, d, 1)), a, b, 0, d)
         length = math.sqrt(length2)
         if length <= SPRING_MIN_LENGTH:
             continue
@@ -582,16 +605,20 @@ def implicit_euler_substep(x, v, t, ctrl, h, params, scratch, band, lanes):
 
 
 @njit(**_LANE_FLAGS)
-def _advance_lanes(method, x, v, ctrl, h, num_substeps, params, walls, scratch, lanes, width):
+def _advance_lanes(method, x, v, ctrl, h, num_substeps, params, walls, scratch, lanes, width,
+                   dim):
     """Advance a block of W systems by ``num_substeps`` substeps of ``h`` seconds with an explicit
     integrator, colliding after each.
 
+    ``width`` = W and ``dim`` = d are compile-time constants (``numba.literally``: one
+    specialisation per pair, whose loops over lanes and axes have constant trip counts).
     ``x, v, ctrl``: (n, d, W) C-contiguous, updated in place; ``scratch``: (>= NUM_SCRATCH_SLOTS,
     n, d, W); ``lanes``: (NUM_LANE_SLOTS, W), whose ``_LT`` row holds each system's time (s) and is
     advanced, and whose ``_LCONTACTS`` row gets the wall contacts of the call added.
     """
     width = literally(width)
-    n, d = x.shape[0], x.shape[1]
+    d = literally(dim)
+    n = x.shape[0]
     size = n * d * width
     t = lanes[_LT]
     t_stage = lanes[_LT_STAGE]
@@ -617,31 +644,31 @@ def _advance_lanes(method, x, v, ctrl, h, num_substeps, params, walls, scratch, 
     v_startf = v_start.reshape(size)
     if method == VERLET:
         # the first force evaluation of a call; later substeps reuse the last one
-        lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width)
+        lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width, dim)
     for _ in range(num_substeps):
         for j in range(size):
             v_startf[j] = vf[j]
         if method == EULER:
             # y <- y + h f(y)
-            lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width)
+            lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width, dim)
             for j in range(size):
                 xf[j] += h * vf[j]
                 vf[j] += h * af[j]
         elif method == SEMI_IMPLICIT_EULER:
             # v <- v + h a(x, v); x <- x + h v (the new v)
-            lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width)
+            lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width, dim)
             for j in range(size):
                 vf[j] += h * af[j]
                 xf[j] += h * vf[j]
         elif method == MIDPOINT:
             # y <- y + h f(y + (h/2) f(y))
-            lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width)
+            lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width, dim)
             for j in range(size):
                 xtf[j] = xf[j] + 0.5 * h * vf[j]
                 vtf[j] = vf[j] + 0.5 * h * af[j]
             for lane in range(width):
                 t_stage[lane] = t[lane] + 0.5 * h
-            lane_accelerations(xt, vt, t_stage, ctrl, params, f, a, tmp, width)
+            lane_accelerations(xt, vt, t_stage, ctrl, params, f, a, tmp, width, dim)
             for j in range(size):
                 xf[j] += h * vtf[j]
                 vf[j] += h * af[j]
@@ -651,7 +678,7 @@ def _advance_lanes(method, x, v, ctrl, h, num_substeps, params, walls, scratch, 
             for j in range(size):
                 x0[j] = xf[j]
                 v0[j] = vf[j]
-            lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width)
+            lane_accelerations(x, v, t, ctrl, params, f, a, tmp, width, dim)
             for j in range(size):
                 acc_x[j] = v0[j]
                 acc_v[j] = af[j]
@@ -659,13 +686,13 @@ def _advance_lanes(method, x, v, ctrl, h, num_substeps, params, walls, scratch, 
                 vtf[j] = v0[j] + 0.5 * h * af[j]
             for lane in range(width):
                 t_stage[lane] = t[lane] + 0.5 * h
-            lane_accelerations(xt, vt, t_stage, ctrl, params, f, a, tmp, width)
+            lane_accelerations(xt, vt, t_stage, ctrl, params, f, a, tmp, width, dim)
             for j in range(size):
                 acc_x[j] += 2.0 * vtf[j]
                 acc_v[j] += 2.0 * af[j]
                 xtf[j] = x0[j] + 0.5 * h * vtf[j]
                 vtf[j] = v0[j] + 0.5 * h * af[j]
-            lane_accelerations(xt, vt, t_stage, ctrl, params, f, a, tmp, width)
+            lane_accelerations(xt, vt, t_stage, ctrl, params, f, a, tmp, width, dim)
             for j in range(size):
                 acc_x[j] += 2.0 * vtf[j]
                 acc_v[j] += 2.0 * af[j]
@@ -673,7 +700,7 @@ def _advance_lanes(method, x, v, ctrl, h, num_substeps, params, walls, scratch, 
                 vtf[j] = v0[j] + h * af[j]
             for lane in range(width):
                 t_stage[lane] = t[lane] + h
-            lane_accelerations(xt, vt, t_stage, ctrl, params, f, a, tmp, width)
+            lane_accelerations(xt, vt, t_stage, ctrl, params, f, a, tmp, width, dim)
             for j in range(size):
                 xf[j] = x0[j] + (h / 6.0) * (acc_x[j] + vtf[j])
                 vf[j] = v0[j] + (h / 6.0) * (acc_v[j] + af[j])
@@ -693,13 +720,13 @@ def _advance_lanes(method, x, v, ctrl, h, num_substeps, params, walls, scratch, 
                 vtf[j] = vf[j] + 0.5 * h * af[j]
             for lane in range(width):
                 t_stage[lane] = t[lane] + h
-            lane_accelerations(x, vt, t_stage, ctrl, params, f, a2, tmp, width)
+            lane_accelerations(x, vt, t_stage, ctrl, params, f, a2, tmp, width, dim)
             for j in range(size):
                 vf[j] += 0.5 * h * a2f[j]
                 af[j] = a2f[j]
         for lane in range(width):
             t[lane] += h
-        collide_substep(x, v, v_start, h, walls, contacts, tmp, width)
+        collide_substep(x, v, v_start, h, walls, contacts, tmp, width, dim)
 
 
 @njit(cache=True)
@@ -719,8 +746,7 @@ def _advance_implicit(x, v, t, ctrl, h, num_substeps, params, walls, scratch, la
                 v_start[i, k] = v[i, k]
         implicit_euler_substep(x, v, t, ctrl, h, params, scratch, band, lanes)
         t += h
-        collide_substep(x.reshape((n, d, 1)), v.reshape((n, d, 1)), v_start.reshape((n, d, 1)),
-                        h, walls, lanes[_LCONTACTS], lanes[_LTMP:_LTMP + 3], 1)
+        _system_collide(x, v, v_start, h, walls, lanes)
     return t, int(lanes[_LCONTACTS, 0])
 
 
@@ -739,25 +765,33 @@ def advance_system(method, x, v, t, ctrl, h, num_substeps, params, walls, scratc
     if method == IMPLICIT_EULER:
         return _advance_implicit(x, v, t, ctrl, h, num_substeps, params, walls, scratch, lanes)
     lanes[_LT, 0] = t
-    _advance_lanes(method, x.reshape((n, d, 1)), v.reshape((n, d, 1)), ctrl.reshape((n, d, 1)),
-                   h, num_substeps, params, walls,
-                   scratch.reshape((scratch.shape[0], n, d, 1)), lanes, 1)
+    slots = scratch.shape[0]
+    if d == 2:
+        _advance_lanes(method, x.reshape((n, 2, 1)), v.reshape((n, 2, 1)),
+                       ctrl.reshape((n, 2, 1)), h, num_substeps, params, walls,
+                       scratch.reshape((slots, n, 2, 1)), lanes, 1, 2)
+    else:
+        _advance_lanes(method, x.reshape((n, 3, 1)), v.reshape((n, 3, 1)),
+                       ctrl.reshape((n, 3, 1)), h, num_substeps, params, walls,
+                       scratch.reshape((slots, n, 3, 1)), lanes, 1, 3)
     return lanes[_LT, 0], int(lanes[_LCONTACTS, 0])
 
 
 @njit(cache=True, _nrt=False)
 def _advance_block(block, method, x, v, t, ctrl, h, num_substeps, params, walls, scratch,
-                   lane_scratch):
+                   lane_scratch, width, dim):
     """Advance the envs of block ``block`` (envs block * W .. block * W + W - 1 of the batch).
 
     Their new times (s) are left in ``lane_scratch[block, _LT]`` and their wall contacts in
     ``lane_scratch[block, _LCONTACTS]``, lane by lane; ``t`` itself is not written (the env step
     keeps the old time of a step it rolls back). A block wider than one env is copied into the
     scratch's gather slots lane-last, stepped there and copied back; lanes past the batch's last
-    env step a copy of it, whose result is dropped.
+    env step a copy of it, whose result is dropped. ``width`` (1 or LANE_WIDTH, the lanes of
+    ``lane_scratch``) and ``dim`` (the d of x) are compile-time constants.
     """
-    num_envs, n, d = x.shape
-    width = lane_scratch.shape[2]
+    width = literally(width)
+    d = literally(dim)
+    num_envs, n = x.shape[0], x.shape[1]
     first = block * width
     count = min(width, num_envs - first)
     lanes = lane_scratch[block]
@@ -774,7 +808,7 @@ def _advance_block(block, method, x, v, t, ctrl, h, num_substeps, params, walls,
     elif width == 1:  # one env steps in place
         _advance_lanes(method, x[first].reshape((n, d, 1)), v[first].reshape((n, d, 1)),
                        ctrl[first].reshape((n, d, 1)), h, num_substeps, params, walls, blk,
-                       lanes, 1)
+                       lanes, 1, dim)
     elif width == LANE_WIDTH:
         g = blk.shape[0] - GATHER_SLOTS
         bx = blk[g]
@@ -787,14 +821,15 @@ def _advance_block(block, method, x, v, t, ctrl, h, num_substeps, params, walls,
                     bx[i, k, lane] = x[e, i, k]
                     bv[i, k, lane] = v[e, i, k]
                     bc[i, k, lane] = ctrl[e, i, k]
-        _advance_lanes(method, bx, bv, bc, h, num_substeps, params, walls, blk, lanes, LANE_WIDTH)
+        _advance_lanes(method, bx, bv, bc, h, num_substeps, params, walls, blk, lanes, width,
+                       dim)
         for lane in range(count):
             for i in range(n):
                 for k in range(d):
                     x[first + lane, i, k] = bx[i, k, lane]
                     v[first + lane, i, k] = bv[i, k, lane]
     else:
-        raise ValueError("lane_scratch must have 1 or LANE_WIDTH lanes (new_scratch)")
+        raise ValueError("width must be 1 or LANE_WIDTH (new_scratch)")
 
 
 @njit(cache=True, _nrt=False)
@@ -815,11 +850,12 @@ def _check_finite_and_slow(x, v, speed_limit):
 
 @njit(cache=True, _nrt=False)
 def _advance_block_and_check(block, method, x, v, t, ctrl, h, num_substeps, params, walls,
-                             scratch, lane_scratch, speed_limit, contacts, healthy):
+                             scratch, lane_scratch, speed_limit, contacts, healthy, width, dim):
     """``advance_batch`` for one block of envs."""
+    width = literally(width)
+    dim = literally(dim)
     _advance_block(block, method, x, v, t, ctrl, h, num_substeps, params, walls, scratch,
-                   lane_scratch)
-    width = lane_scratch.shape[2]
+                   lane_scratch, width, dim)
     for e in range(block * width, min(block * width + width, x.shape[0])):
         lane = e - block * width
         t[e] = lane_scratch[block, _LT, lane]
@@ -831,25 +867,34 @@ def _advance_block_and_check(block, method, x, v, t, ctrl, h, num_substeps, para
 def advance_batch(method, x, v, t, ctrl, h, num_substeps, params, walls, scratch, lane_scratch,
                   speed_limit,
                   # outputs
-                  contacts, healthy):
+                  contacts, healthy,
+                  # compile-time constants
+                  width, dim):
     """Advance every system of the batch; ``x, v, ctrl`` are (num_envs, n, d), ``t`` (num_envs,).
 
     ``scratch, lane_scratch`` come from ``new_scratch`` (blocks of ``lane_width`` systems).
     Writes the wall impacts of each system into ``contacts`` (num_envs,) and into ``healthy``
     (num_envs,) whether its state stayed finite with every speed <= ``speed_limit`` (m/s).
+    ``width`` is the lanes of ``lane_scratch`` and ``dim`` the d of x, both compiled in.
     """
+    width = literally(width)
+    dim = literally(dim)
     for block in range(lane_scratch.shape[0]):
         _advance_block_and_check(block, method, x, v, t, ctrl, h, num_substeps, params, walls,
-                                 scratch, lane_scratch, speed_limit, contacts, healthy)
+                                 scratch, lane_scratch, speed_limit, contacts, healthy, width,
+                                 dim)
 
 
 @njit(cache=True, parallel=True)
 def advance_batch_parallel(method, x, v, t, ctrl, h, num_substeps, params, walls, scratch,
-                           lane_scratch, speed_limit, contacts, healthy):
+                           lane_scratch, speed_limit, contacts, healthy, width, dim):
     """``advance_batch`` with the blocks split over threads (systems are independent)."""
+    width = literally(width)
+    dim = literally(dim)
     for block in prange(lane_scratch.shape[0]):
         _advance_block_and_check(block, method, x, v, t, ctrl, h, num_substeps, params, walls,
-                                 scratch, lane_scratch, speed_limit, contacts, healthy)
+                                 scratch, lane_scratch, speed_limit, contacts, healthy, width,
+                                 dim)
 
 
 @njit(cache=True)
@@ -936,10 +981,11 @@ def _all_finite(a):
 def _step_block(
         block, method, x, v, t, control, action, actuated, max_force, h, num_substeps, params,
         walls, scratch, lane_scratch, speed_limit, energy_slack, x_before, v_before, clipped,
-        contacts, diverged, energy, energy_budget):
+        contacts, diverged, energy, energy_budget, width, dim):
     """The envs of block ``block`` in ``control_and_advance_batch``."""
-    num_envs, n, d = x.shape
-    width = lane_scratch.shape[2]
+    width = literally(width)
+    d = literally(dim)
+    num_envs, n = x.shape[0], x.shape[1]
     first = block * width
     last = min(first + width, num_envs)
     for e in range(first, last):
@@ -954,7 +1000,7 @@ def _step_block(
                 x_before[e, i, k] = x[e, i, k]
                 v_before[e, i, k] = v[e, i, k]
     _advance_block(block, method, x, v, t, control, h, num_substeps, params, walls, scratch,
-                   lane_scratch)
+                   lane_scratch, width, dim)
     for e in range(first, last):
         t_end = lane_scratch[block, _LT, e - first]
         contacts[e] = int(lane_scratch[block, _LCONTACTS, e - first])
@@ -999,7 +1045,9 @@ def control_and_advance_batch(
         method, x, v, t, control, action, actuated, max_force, h, num_substeps, params, walls,
         scratch, lane_scratch, speed_limit, energy_slack,
         # outputs and state kept between calls
-        x_before, v_before, clipped, contacts, diverged, energy, energy_budget):
+        x_before, v_before, clipped, contacts, diverged, energy, energy_budget,
+        # compile-time constants
+        width, dim):
     """Step every env of the batch; arrays lead with the batch axis (``envs.batch.ChainBatch``).
 
     Returns False, having changed nothing, if an entry of ``action`` is not finite; else True.
@@ -1009,15 +1057,18 @@ def control_and_advance_batch(
     actions, ``contacts`` (num_envs,), ``diverged`` (num_envs,), ``energy`` (num_envs, 3) J;
     ``energy_budget`` (num_envs,) J is updated in place.
     A system is diverged when its state is non-finite, a speed exceeds ``speed_limit``, or its
-    energy exceeds twice its budget plus ``energy_slack``.
+    energy exceeds twice its budget plus ``energy_slack``. ``width`` is the lanes of
+    ``lane_scratch`` and ``dim`` the d of x, both compiled in (``numba.literally``).
     """
+    width = literally(width)
+    dim = literally(dim)
     if not _all_finite(action):
         return False
     for block in range(lane_scratch.shape[0]):
         _step_block(
             block, method, x, v, t, control, action, actuated, max_force, h, num_substeps,
             params, walls, scratch, lane_scratch, speed_limit, energy_slack, x_before, v_before,
-            clipped, contacts, diverged, energy, energy_budget)
+            clipped, contacts, diverged, energy, energy_budget, width, dim)
     return True
 
 
@@ -1026,21 +1077,26 @@ def control_and_advance_batch_parallel(
         method, x, v, t, control, action, actuated, max_force, h, num_substeps, params, walls,
         scratch, lane_scratch, speed_limit, energy_slack,
         # outputs and state kept between calls
-        x_before, v_before, clipped, contacts, diverged, energy, energy_budget):
+        x_before, v_before, clipped, contacts, diverged, energy, energy_budget,
+        # compile-time constants
+        width, dim):
     """``control_and_advance_batch`` with the blocks split over threads."""
+    width = literally(width)
+    dim = literally(dim)
     if not _all_finite(action):
         return False
     for block in prange(lane_scratch.shape[0]):
         _step_block(
             block, method, x, v, t, control, action, actuated, max_force, h, num_substeps,
             params, walls, scratch, lane_scratch, speed_limit, energy_slack, x_before, v_before,
-            clipped, contacts, diverged, energy, energy_budget)
+            clipped, contacts, diverged, energy, energy_budget, width, dim)
     return True
 
 
-def compiled_entry(dispatcher, args: tuple):
+def compiled_entry(dispatcher, args: tuple, literal_args: tuple = ()):
     """The compiled function ``dispatcher`` runs for ``args``, to be called with arguments of
-    exactly these types (the same arrays, updated in place, and the same constants).
+    exactly these types (the same arrays, updated in place, and the same constants); the
+    arguments at the indices ``literal_args`` are compiled in as constants (``numba.literally``).
 
     A numba dispatcher resolves the types of its arguments on every call: for the env step
     kernel's 23 arguments (two of them tuples of arrays) that took 1.0 us of a 3.9 us call
@@ -1048,6 +1104,7 @@ def compiled_entry(dispatcher, args: tuple):
     specialisation for the types of ``args`` and returns its entry point, which skips that step;
     any other return falls back to the dispatcher itself.
     """
-    signature = tuple(numba.typeof(a) for a in args)
+    signature = tuple(numba.types.literal(a) if i in literal_args else numba.typeof(a)
+                      for i, a in enumerate(args))
     entry = dispatcher.compile(signature)
     return entry if callable(entry) else dispatcher

@@ -67,13 +67,20 @@ class ParticleSystem:
         self._params = model.kernel_arrays
         self._walls = model.wall_arrays
         # the integrator's workspace, for blocks of lane_width systems (see kernels.py, "Lanes")
+        self._lane_width = kernels.lane_width(self.num_envs, self._method)
         self._scratch, self._lane_scratch = kernels.new_scratch(
             self.num_envs, n, d, kernels.scratch_slots(self._method, model.spring_ij, d),
-            lanes=kernels.lane_width(self.num_envs, self._method))
+            lanes=self._lane_width)
         self.contacts = np.zeros(self.num_envs, dtype=np.int64)
         self.healthy = np.ones(self.num_envs, dtype=np.bool_)
         self._force = np.zeros(shape)
         self._accel = np.zeros(shape)
+        self._advance_call = None  # the compiled step, bound at the first ``step``
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_advance_call"] = None  # a compiled entry point does not pickle
+        return state
 
     # --- the handout's solver interface -------------------------------------------------------
 
@@ -131,10 +138,16 @@ class ParticleSystem:
         its state is finite with all speeds <= ``speed_limit``. ``h`` and ``num_substeps`` are
         trusted here (the hot path); callers validate them once.
         """
-        advance = kernels.advance_batch_parallel if self.parallel else kernels.advance_batch
-        advance(self._method, self.x, self.v, self.t, self.control, h, num_substeps,
+        args = (self._method, self.x, self.v, self.t, self.control, float(h), int(num_substeps),
                 self._params, self._walls, self._scratch, self._lane_scratch, self.speed_limit,
-                self.contacts, self.healthy)
+                self.contacts, self.healthy, self._lane_width, self.x.shape[2])
+        if self._advance_call is None:
+            # looked up once for these argument types (kernels.compiled_entry); the last two
+            # arguments, the lane width and d, are compiled in
+            advance = kernels.advance_batch_parallel if self.parallel else kernels.advance_batch
+            self._advance_call = kernels.compiled_entry(advance, args, (len(args) - 2,
+                                                                        len(args) - 1))
+        self._advance_call(*args)
 
     def energy(self) -> np.ndarray:
         """(num_envs, 3) J: kinetic, gravitational (+ attractor) potential, spring potential."""
