@@ -426,8 +426,11 @@ def main(argv=None) -> int:
 
     print(f"## 1. Agreement, compiled vs numpy after {args.check_substeps} substeps of h = {H} s")
     print()
+    # 1 and 16 systems step as one-lane blocks, 40 as a block of LANE_WIDTH = 32 lanes and a
+    # padded one (physics/kernels.py, "Lanes")
     rows = check_agreement(model, 1, args.check_substeps, args.tolerance)
     rows += check_agreement(model, 16, args.check_substeps, args.tolerance)
+    rows += check_agreement(model, 40, args.check_substeps, args.tolerance)
     print_table(["integrator", "num_envs", "substeps", "max abs dx (m)", "max abs dv (m/s)",
                  "bitwise", "contacts compiled / numpy", f"<= {args.tolerance:g}"], rows)
     agree = all(r[-1] == "ok" for r in rows)
