@@ -53,9 +53,10 @@ GATHER_SLOTS = 3
 # call, and three temporaries of the force and wall loops.
 _LT, _LT_STAGE, _LCONTACTS, _LTMP = 0, 1, 2, 3
 NUM_LANE_SLOTS = 6
-# Systems per block for the explicit integrators (implicit_euler: 1). Measured on the 10-particle
-# RK4 chain (docs/benchmarks.md): 16 lanes reach most of the SIMD gain, 32 a little more.
-LANE_WIDTH = 32
+# Systems per block for the explicit integrators (implicit_euler: 1). Measured on the vector env
+# at 1024 envs of the 10-particle RK4 chain, 2 threads (docs/benchmarks.md): 404,000 / 458,000 /
+# 541,000 / 538,000 env-steps/s at 16 / 32 / 64 / 128 lanes.
+LANE_WIDTH = 64
 # implicit_euler reuses slots the explicit methods use: f0 in _F, the right-hand side (then the
 # solution dv) in _IMP_RHS, the forward-eliminated right-hand side g in _IMP_G, and for a chain
 # the d x d diagonal blocks in _IMP_D .. _IMP_D + d - 1 and the off-diagonal blocks in
