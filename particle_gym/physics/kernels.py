@@ -11,11 +11,13 @@ Everything here is ``numba.njit(cache=True)``. Array shapes, with ``n`` particle
 **Lanes.** The forces, the explicit integrators and the walls are written for a block of W
 systems stored lane-last, ``x[i, k, lane]`` = coordinate k of particle i in system ``lane``, so
 that the innermost loop of every formula runs over the systems with unit stride and compiles to
-SIMD instructions (4 float64 systems per AVX2 instruction, 8 per AVX-512). Each lane does exactly
-the arithmetic a single system would, in the same order, so a block's results are bitwise those
-of its systems stepped one by one. A single system is a block of one lane (``advance_system``,
-``accumulate_forces``); the batch drivers copy blocks of ``lane_width`` envs into lane-last
-scratch, step them, and copy them back.
+SIMD instructions (on the benchmark machine LLVM emits 256-bit AVX2 ones, 4 float64 systems per
+instruction). Each lane does exactly the arithmetic a single system would, in the same order, so
+a block's results are bitwise those of its systems stepped one by one. The block width and d
+are compile-time constants (``numba.literally``), so loops over lanes and axes have constant
+trip counts and a one-lane block carries no loop overhead. A single system is a block of one
+lane (``advance_system``, ``accumulate_forces``); the batch drivers copy blocks of
+``lane_width`` envs into lane-last scratch, step them, and copy them back.
 
 The derivative evaluation follows the handout's derivEval loop: clear the force accumulators,
 let each force object add its contribution, gather ``[v, f/m]``. For a particle system the
