@@ -39,6 +39,7 @@ from _common import fmt_rate, load_average, machine_header, measure, print_table
 
 from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
 from particle_gym.physics.kernels import (
+    LANE_WIDTH,
     MAX_COLLISION_PASSES,
     PENETRATION_TOLERANCE,
     SPRING_MIN_LENGTH,
@@ -426,11 +427,11 @@ def main(argv=None) -> int:
 
     print(f"## 1. Agreement, compiled vs numpy after {args.check_substeps} substeps of h = {H} s")
     print()
-    # 1 and 16 systems step as one-lane blocks, 40 as a block of LANE_WIDTH = 32 lanes and a
-    # padded one (physics/kernels.py, "Lanes")
+    # 1 and 16 systems step as one-lane blocks, LANE_WIDTH + 6 as a full block of LANE_WIDTH
+    # lanes and a padded one (physics/kernels.py, "Lanes")
     rows = check_agreement(model, 1, args.check_substeps, args.tolerance)
     rows += check_agreement(model, 16, args.check_substeps, args.tolerance)
-    rows += check_agreement(model, 40, args.check_substeps, args.tolerance)
+    rows += check_agreement(model, LANE_WIDTH + 6, args.check_substeps, args.tolerance)
     print_table(["integrator", "num_envs", "substeps", "max abs dx (m)", "max abs dv (m/s)",
                  "bitwise", "contacts compiled / numpy", f"<= {args.tolerance:g}"], rows)
     agree = all(r[-1] == "ok" for r in rows)

@@ -296,3 +296,15 @@ def test_batch_equals_loop_of_single_systems_bitwise(chain_builder, rng, method,
     assert not batch.healthy[-1] and batch.healthy[:-1].all()
     # the envs really differ from one another
     assert len({batch.x[e].tobytes() for e in range(num_envs)}) == num_envs
+
+
+def test_parallel_auto_needs_two_blocks_of_lanes(chain_builder):
+    # threads share out blocks of lanes; one block (here up to LANE_WIDTH envs) stays serial
+    model = chain_builder(2, 4).finalize()
+    width = kernels.LANE_WIDTH
+    assert kernels.lane_width(width // 2 - 1, INTEGRATORS["rk4"].code) == 1
+    assert kernels.lane_width(width // 2, INTEGRATORS["rk4"].code) == width
+    assert kernels.lane_width(1024, INTEGRATORS["implicit_euler"].code) == 1
+    assert not ParticleSystem(model, width, "rk4").parallel
+    assert ParticleSystem(model, width + 1, "rk4").parallel
+    assert ParticleSystem(model, 64, "implicit_euler").parallel  # 64 one-system blocks

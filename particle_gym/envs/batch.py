@@ -19,7 +19,6 @@ from gymnasium import spaces
 from numba import njit
 
 from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem, kernels
-from particle_gym.physics import system as physics_system
 from particle_gym.physics.substeps import auto_substeps
 from particle_gym.physics.validation import (
     check_choice,
@@ -224,8 +223,8 @@ class ChainBatch:
         self._energy = np.zeros((num_envs, 3))
         self.energy_budget = np.zeros(num_envs)
         self.energy_slack = self._energy_slack()
-        # read at construction, so a changed physics.system.PARALLEL_MIN_ENVS takes effect
-        self._parallel = num_envs >= physics_system.PARALLEL_MIN_ENVS
+        # the system's parallel="auto" choice, made at construction (physics.system.use_threads)
+        self._parallel = self.system.parallel
         self._step_call = self._score_call = None  # bound at the first step (_bind_kernels)
 
     # --- limits ----------

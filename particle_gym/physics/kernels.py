@@ -83,9 +83,11 @@ SPRING_MIN_LENGTH = 1e-12
 
 
 def lane_width(num_envs: int, method: int) -> int:
-    """Systems per block: LANE_WIDTH for an explicit integrator on num_envs >= LANE_WIDTH
-    systems, else 1 (implicit_euler is solved one system at a time)."""
-    return LANE_WIDTH if method != IMPLICIT_EULER and num_envs >= LANE_WIDTH else 1
+    """Systems per block: LANE_WIDTH for an explicit integrator on num_envs >= LANE_WIDTH / 2
+    systems, else 1 (implicit_euler is solved one system at a time). A block of LANE_WIDTH lanes
+    half filled still beats one-lane blocks: 64 lanes step 64 systems (RK4, 4 particles, 3
+    substeps) in 24 us, one-lane blocks 32 systems in 58 us (docs/benchmarks.md, section 2)."""
+    return LANE_WIDTH if method != IMPLICIT_EULER and 2 * num_envs >= LANE_WIDTH else 1
 
 
 @njit(inline="always", **_LANE_FLAGS)

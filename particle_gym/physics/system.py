@@ -26,9 +26,17 @@ from particle_gym.physics.integrators import INTEGRATORS
 from particle_gym.physics.model import Model
 from particle_gym.physics.validation import check_choice, check_int, check_positive
 
-# Batches at least this large are stepped with threads over the batch axis
-# (measured in benchmarks/bench_core.py: below it thread start-up costs more than it saves).
+# Batches at least this large are stepped with threads over the batch axis, if they make two
+# blocks or more (the threads share out blocks of kernels.lane_width systems). Threads pay from
+# 4 one-lane blocks on an idle machine (benchmarks/bench_core.py, docs/benchmarks.md section 2),
+# but stall for milliseconds when another process holds a core; 64 keeps small batches serial.
 PARALLEL_MIN_ENVS = 64
+
+
+def use_threads(num_envs: int, method: int) -> bool:
+    """``parallel="auto"``: threads for num_envs >= PARALLEL_MIN_ENVS in two blocks or more."""
+    blocks = -(-num_envs // kernels.lane_width(num_envs, method))
+    return num_envs >= PARALLEL_MIN_ENVS and blocks >= 2
 
 
 class ParticleSystem:
@@ -38,7 +46,7 @@ class ParticleSystem:
         model: the static description.
         num_envs: batch size, >= 1.
         integrator: a key of :data:`~particle_gym.physics.integrators.INTEGRATORS`.
-        parallel: ``True``/``False``, or ``"auto"`` (threads when num_envs >= PARALLEL_MIN_ENVS).
+        parallel: ``True``/``False``, or ``"auto"`` (threads when ``use_threads``).
         speed_limit: m/s; a system whose state turns non-finite or any of whose particles ends a
             step faster than this is reported unhealthy by :meth:`step`.
     """
@@ -51,7 +59,7 @@ class ParticleSystem:
         self.integrator = integrator
         self._method = INTEGRATORS[integrator].code
         if parallel == "auto":
-            parallel = self.num_envs >= PARALLEL_MIN_ENVS
+            parallel = use_threads(self.num_envs, self._method)
         check_choice("parallel", parallel, (True, False))
         self.parallel = parallel
         self.speed_limit = float("inf") if speed_limit == math.inf else check_positive(
