@@ -245,7 +245,8 @@ class ChainBatch:
     def _bind_kernels(self) -> None:
         """The two compiled calls of a step with their arguments, bound at the first step.
 
-        Every argument is an array this batch owns and updates in place, or a constant, so the
+        Every argument is an array this batch owns and updates in place, or a constant (numbers
+        as float / int, so that an int keyword argument does not compile another variant), so the
         argument tuples are built once and the compiled functions are looked up for their types
         once (``kernels.compiled_entry``), not on every step.
         """
@@ -255,10 +256,10 @@ class ChainBatch:
                 else kernels.control_and_advance_batch)
         self._step_args = (
             sys._method, sys.x, sys.v, sys.t, sys.control, self._action, self.actuated_index,
-            p.max_force, self.h, self.substeps, sys._params, sys._walls, sys._scratch,
-            sys._lane_scratch, self.speed_limit, self.energy_slack, self._x_before,
-            self._v_before, self.last_action, self._contacts, self._diverged, self._energy,
-            self.energy_budget, sys._lane_width, p.dim)
+            float(p.max_force), float(self.h), int(self.substeps), sys._params, sys._walls,
+            sys._scratch, sys._lane_scratch, float(self.speed_limit), float(self.energy_slack),
+            self._x_before, self._v_before, self.last_action, self._contacts, self._diverged,
+            self._energy, self.energy_budget, sys._lane_width, p.dim)
         score, self._score_args = self._score_call_arguments()
         last = len(self._step_args) - 1
         self._step_call = kernels.compiled_entry(step, self._step_args, (last - 1, last))
@@ -491,7 +492,7 @@ class ReachBatch(ChainBatch):
     def _score_call_arguments(self):
         p = self.params
         return _reach_score, (self.system.x, self.system.v, self.target, self.last_action,
-                              p.ctrl_cost_weight, p.success_radius, self._contacts,
+                              float(p.ctrl_cost_weight), float(p.success_radius), self._contacts,
                               self._diverged, self._energy, self.obs, self.out)
 
     def distance(self):
@@ -594,9 +595,9 @@ class BounceBatch(ChainBatch):
     def _score_call_arguments(self):
         p = self.params
         return _bounce_score, (self.system.x, self.system.v, self.mass_fraction,
-                               p.target_height, p.box_size[1], p.gravity, self.last_action,
-                               p.ctrl_cost_weight, self._contacts, self._diverged, self._energy,
-                               self.reached, self.obs, self.out)
+                               float(p.target_height), float(p.box_size[1]), float(p.gravity),
+                               self.last_action, float(p.ctrl_cost_weight), self._contacts,
+                               self._diverged, self._energy, self.reached, self.obs, self.out)
 
 
 @njit(cache=True)
