@@ -173,7 +173,8 @@ def test_unsupported_autoreset_mode_raises(mode):
 @pytest.mark.parametrize("env_id", ENV_IDS)
 @pytest.mark.parametrize(("name", "value"), [("n_particles", 1), ("restitution", 1.5),
                                              ("integrator", "foo"), ("stiffness", 100.0),
-                                             ("num_envs", 0), ("max_episode_steps", 0)])
+                                             ("num_envs", 0), ("max_episode_steps", 0),
+                                             ("parallel", "yes"), ("parallel", 1)])
 def test_invalid_argument_raises_value_error_naming_it(env_id, name, value):
     kwargs = {"num_envs": 2, name: value}
     with pytest.raises(ValueError, match=name):
@@ -233,10 +234,19 @@ def test_vector_env_reproduces_single_envs_bitwise(env_id, case, kwargs, mode):
         assert any(0 < sum(t == u for _, u in ref.end_steps) < num_envs for t in steps)
 
 
+@pytest.mark.parametrize("parallel", ["auto", False])
 @pytest.mark.parametrize("mode", MODES, ids=lambda m: m.value)
-def test_threaded_batch_reproduces_single_envs_bitwise(mode):
-    """A batch large enough to be stepped by threads (the parallel compiled path)."""
-    run_against_reference(REACH, 80, mode, max_episode_steps=4, n_steps=9)
+def test_threaded_batch_reproduces_single_envs_bitwise(mode, parallel):
+    """A batch large enough to be stepped by threads (80 envs: a block of 64 lanes and a padded
+    one), with the threads and without them."""
+    run_against_reference(REACH, 80, mode, max_episode_steps=4, n_steps=9, parallel=parallel)
+
+
+def test_parallel_argument_chooses_the_threads():
+    assert gym.make_vec(REACH, num_envs=256).unwrapped.batch._parallel
+    assert not gym.make_vec(REACH, num_envs=256, parallel=False).unwrapped.batch._parallel
+    assert gym.make_vec(REACH, num_envs=2, parallel=True).unwrapped.batch._parallel
+    assert not gym.make_vec(REACH, num_envs=2).unwrapped.batch._parallel
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)

@@ -92,6 +92,7 @@ class ChainParams:
     max_force: float = 1.5
     actuated: str = "all"
     reset_noise_scale: float = 0.05
+    parallel: bool | str = "auto"
 
     def __post_init__(self):
         check_int("n_particles", self.n_particles, 2, 1000)
@@ -133,6 +134,9 @@ class ChainParams:
         check_nonnegative("max_force", self.max_force)
         check_choice("actuated", self.actuated, ("head", "all"))
         check_nonnegative("reset_noise_scale", self.reset_noise_scale)
+        if not (self.parallel == "auto" or isinstance(self.parallel, bool)):
+            raise InvalidArgumentError(
+                f"parallel must be 'auto', True or False, got {self.parallel!r}")
 
     @classmethod
     def from_kwargs(cls, **kwargs):
@@ -203,7 +207,7 @@ class ChainBatch:
             self.substeps = p.substeps
         self.h = p.ctrl_dt / self.substeps
         self.speed_limit = self._speed_limit()
-        self.system = ParticleSystem(self.model, num_envs, p.integrator)
+        self.system = ParticleSystem(self.model, num_envs, p.integrator, parallel=p.parallel)
         self.single_action_space = spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
         # Finite bounds: positions stay in the box (collisions), speeds stay <= speed_limit
         # (a faster state is diverged and is never returned).
@@ -223,7 +227,7 @@ class ChainBatch:
         self._energy = np.zeros((num_envs, 3))
         self.energy_budget = np.zeros(num_envs)
         self.energy_slack = self._energy_slack()
-        # the system's parallel="auto" choice, made at construction (physics.system.use_threads)
+        # threads over the batch: the system's choice (parallel="auto": physics.system.use_threads)
         self._parallel = self.system.parallel
         self._step_call = self._score_call = None  # bound at the first step (_bind_kernels)
 

@@ -172,6 +172,7 @@ class ChainReachEnv(ChainEnv):
     | max_force         | float       | 1.5          | N      | force on an actuated particle at action 1            |
     | actuated          | str         | "all"        | -      | "all" particles, or "head" (particle 0 only)         |
     | reset_noise_scale | float       | 0.05         | m, m/s | half-width of the uniform reset noise                |
+    | parallel          | bool or str | "auto"       | -      | threads over a vector env's batch: "auto", True, False |
     | success_radius    | float       | 0.1          | m      | tail-to-target distance counted as success           |
     | ctrl_cost_weight  | float       | 0.05         | -      | weight of the control cost                           |
     | render_mode       | str or None | None         | -      | None, "rgb_array" or "human"                         |
@@ -186,6 +187,11 @@ class ChainReachEnv(ChainEnv):
     integrator stable on the scene (a Gershgorin bound on the spring graph's stiffest frequency and
     damping; ``particle_gym.physics.substeps``); the value in use is ``env.unwrapped.batch.substeps``
     and ``info["substeps"]`` at reset.
+
+    ``parallel`` matters for ``gym.make_vec``: ``"auto"`` steps a batch of at least 64 envs (in two
+    or more blocks of 64) with numba's threads, ``False`` keeps it on one thread, which is the
+    better choice on a machine whose cores are busy with other work (a 2-thread step waits for
+    the slower thread; ``docs/benchmarks.md``, section 2). Results are the same either way.
 
     ## Version History
 
@@ -269,6 +275,7 @@ class ChainBounceEnv(ChainEnv):
     | max_force         | float       | 0.5          | N      | force on an actuated particle at action 1            |
     | actuated          | str         | "all"        | -      | "all" or "head"                                      |
     | reset_noise_scale | float       | 0.05         | m, m/s | half-width of the uniform reset noise                |
+    | parallel          | bool or str | "auto"       | -      | threads over a vector env's batch: "auto", True, False |
     | target_height     | float       | 1.5          | m      | centre-of-mass height counted as success, (0, h]     |
     | start_height      | float       | 0.5          | m      | height the chain is dropped from, [0, h]             |
     | ctrl_cost_weight  | float       | 0.01         | -      | weight of the control cost                           |
