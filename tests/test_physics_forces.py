@@ -172,7 +172,7 @@ def oracle_substep(scene, method, x, v, t, ctrl, h):
         v1 = v + h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
     elif method == "verlet":
         # velocity Verlet: x1 = x + h v + h^2/2 a0, v1 = v + h/2 (a0 + a1); the velocity-dependent
-        # forces in a1 see the Euler-predicted v + h a0 (documented in kernels.advance_system)
+        # forces in a1 see the Euler-predicted v + h a0 (documented in kernels._advance_lanes)
         a0 = acc(x, v, t)
         x1 = x + h * v + 0.5 * h * h * a0
         v1 = v + 0.5 * h * (a0 + acc(x1, v + h * a0, t + h))

@@ -2,7 +2,8 @@
 
 A ``ChainBatch`` owns one :class:`~particle_gym.physics.system.ParticleSystem` of ``num_envs``
 chains and the task logic (reset distribution, control mapping, observation, reward, episode end)
-as array code over the batch axis. The single Gymnasium env is a batch of one
+over the batch axis: compiled loops over the envs write observation, reward and info into the
+buffers ``obs`` and ``out``. The single Gymnasium env is a batch of one
 (``envs/chain.py``); the native vector env is a batch of N (``envs/vector.py``). There is no
 second copy of the dynamics or of a reward.
 """
@@ -161,7 +162,8 @@ class ChainBatch:
     The chain: particles 0..n-1, damped springs between neighbours, gravity along -y, viscous
     drag, and the 2 d walls of the box ``[-w/2, w/2] x [0, h] (x [-D/2, D/2])``.
 
-    Subclasses define the task: ``_reset_task``, ``_task_observation``, ``_reward``.
+    Subclasses define the task: ``_reset_task``, ``task_info_names``, ``_observe``,
+    ``_score_call_arguments`` (and may write ``_info`` out for speed).
     """
 
     params_class = ChainParams
@@ -213,7 +215,7 @@ class ChainBatch:
         # (a faster state is diverged and is never returned).
         low, high = self._observation_bounds()
         self.single_observation_space = spaces.Box(low, high, dtype=np.float64)
-        # outputs of a step, rewritten in place by every step (and obs by every reset)
+        # outputs of a step, rewritten in place by every step (obs also by ``observe``)
         self.obs = np.zeros((num_envs, len(low)))
         self.out = np.zeros((num_envs, OUT_TASK + len(self.task_info_names)))
         # step buffers, allocated once
@@ -252,7 +254,8 @@ class ChainBatch:
         Every argument is an array this batch owns and updates in place, or a constant (numbers
         as float / int, so that an int keyword argument does not compile another variant), so the
         argument tuples are built once and the compiled functions are looked up for their types
-        once (``kernels.compiled_entry``), not on every step.
+        once (``kernels.compiled_entry``), not on every step. The tuples hold the arrays
+        themselves: the batch updates them in place (``a[...] = ...``) and never rebinds them.
         """
         p = self.params
         sys = self.system
@@ -263,7 +266,7 @@ class ChainBatch:
             float(p.max_force), float(self.h), int(self.substeps), sys._params, sys._walls,
             sys._scratch, sys._lane_scratch, float(self.speed_limit), float(self.energy_slack),
             self._x_before, self._v_before, self.last_action, self._contacts, self._diverged,
-            self._energy, self.energy_budget, sys._lane_width, p.dim)
+            self._energy, self.energy_budget, sys._lane_width, sys.x.shape[2])
         score, self._score_args = self._score_call_arguments()
         last = len(self._step_args) - 1
         self._step_call = kernels.compiled_entry(step, self._step_args, (last - 1, last))
@@ -357,6 +360,8 @@ class ChainBatch:
         observation, reward and info.
         """
         a = action if isinstance(action, np.ndarray) else np.asarray(action, dtype=np.float64)
+        if single and self.num_envs != 1:
+            raise ValueError(f"single=True needs a batch of one env, this one has {self.num_envs}")
         want = (self.action_dim,) if single else self._action_shape
         if a.shape != want:
             raise ValueError(f"action must have shape {want}, got shape {a.shape}")
@@ -500,7 +505,7 @@ class ReachBatch(ChainBatch):
                               self._diverged, self._energy, self.obs, self.out)
 
     def distance(self):
-        """(num_envs,) m, tail-to-target distance (as of the last step or reset)."""
+        """(num_envs,) m, tail-to-target distance of the current state (rewrites ``obs``)."""
         self._observe()
         n, d = self.params.n_particles, self.params.dim
         return np.sqrt((self.obs[:, 2 * n * d + d:] ** 2).sum(axis=1))

@@ -188,10 +188,11 @@ class ChainReachEnv(ChainEnv):
     damping; ``particle_gym.physics.substeps``); the value in use is ``env.unwrapped.batch.substeps``
     and ``info["substeps"]`` at reset.
 
-    ``parallel`` matters for ``gym.make_vec``: ``"auto"`` steps a batch of at least 64 envs (in two
-    or more blocks of 64) with numba's threads, ``False`` keeps it on one thread, which is the
-    better choice on a machine whose cores are busy with other work (a 2-thread step waits for
-    the slower thread; ``docs/benchmarks.md``, section 2). Results are the same either way.
+    ``parallel`` matters for ``gym.make_vec``: ``"auto"`` steps a batch of at least 64 envs in two
+    or more blocks (65 envs and up; 64 for implicit_euler, one env per block) with numba's
+    threads; ``False`` keeps it on one thread, the better choice on a machine whose cores are busy
+    with other work (a 2-thread step waits for the slower thread; ``docs/benchmarks.md``,
+    section 2). Results are the same either way.
 
     ## Version History
 

@@ -1,7 +1,8 @@
 """Integrator names, their kernel codes and the facts about each that callers need.
 
-The stepping itself is in ``kernels.advance_system``, one branch per method, each written from its
-textbook definition on the phase-space vector y = [x, v] (see the comments there).
+The stepping itself is in ``kernels._advance_lanes`` (the explicit methods, one branch each) and
+``kernels.implicit_euler_substep``, each written from its textbook definition on the phase-space
+vector y = [x, v] (see the comments there).
 """
 
 from __future__ import annotations

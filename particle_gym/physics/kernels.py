@@ -52,7 +52,7 @@ NUM_SCRATCH_SLOTS = 10
 # A block's scratch has GATHER_SLOTS more slots at its end: the block's copies of x, v and ctrl.
 GATHER_SLOTS = 3
 # Per-lane scratch, each (W,), in ``lane_scratch[block, slot]``: time, stage time, contacts of the
-# call, and three temporaries of the force and wall loops.
+# call, and temporaries of the force and wall loops (up to three).
 _LT, _LT_STAGE, _LCONTACTS, _LTMP = 0, 1, 2, 3
 NUM_LANE_SLOTS = 6
 # Systems per block for the explicit integrators (implicit_euler: 1). Measured on the vector env
@@ -85,8 +85,8 @@ SPRING_MIN_LENGTH = 1e-12
 def lane_width(num_envs: int, method: int) -> int:
     """Systems per block: LANE_WIDTH for an explicit integrator on num_envs >= LANE_WIDTH / 2
     systems, else 1 (implicit_euler is solved one system at a time). A block of LANE_WIDTH lanes
-    half filled still beats one-lane blocks: 64 lanes step 64 systems (RK4, 4 particles, 3
-    substeps) in 24 us, one-lane blocks 32 systems in 58 us (docs/benchmarks.md, section 2)."""
+    half filled still beats one-lane blocks: one 64-lane block steps 32 systems (RK4, 4 particles,
+    3 substeps) in 22 us, 16 one-lane blocks take 30 us for 16 (docs/benchmarks.md, section 2)."""
     return LANE_WIDTH if method != IMPLICIT_EULER and 2 * num_envs >= LANE_WIDTH else 1
 
 
@@ -314,8 +314,6 @@ def collide_substep(x, v, v_start, h, walls, contacts, tmp, width, dim):
       back at k_r g h after every substep (jitter, a contact every substep). A ball dropped from
       H is a real impact while sqrt(2 g H) > 3 g h, i.e. H > 4.5 g h^2 (4 mm at h = 10 ms,
       4e-5 m at 1 ms); lower bounces end in rest.
-
-    Returns the number of contacts (resting ones included; at most one per particle and wall in
 
     Contacts are counted resting ones included; at most one per particle and wall in the first
     pass, the repeated position passes add none.
@@ -806,7 +804,7 @@ def _advance_block(block, method, x, v, t, ctrl, h, num_substeps, params, walls,
         lanes[_LCONTACTS, lane] = 0.0
     if method == IMPLICIT_EULER:  # one env per block (lane_width)
         slots = blk.shape[0]
-        t_end, hits = _advance_implicit(x[first], v[first], t[first], ctrl[first], h,
+        t_end, _ = _advance_implicit(x[first], v[first], t[first], ctrl[first], h,
                                         num_substeps, params, walls,
                                         blk.reshape((slots, n, d)), lanes)
         lanes[_LT, 0] = t_end
@@ -1027,9 +1025,10 @@ def _step_block(
                 energy_budget[e] = budget
         if healthy:
             t[e] = t_end
-            # A chain at rest keeps a velocity that drag shrinks geometrically for ever; below
-            # ~1e-308 m/s it would be subnormal, and subnormal arithmetic is many times slower
-            # (measured: a resting chain's step went from 5 to 12 us). Zero is the answer.
+            # A chain at rest keeps a velocity that drag shrinks geometrically for ever; its
+            # square (in the energy) turns subnormal below 1e-154 m/s, the velocity itself below
+            # 1e-308, and subnormal arithmetic is many times slower (measured: a resting chain's
+            # step went from 8.5 to 17 us). VELOCITY_FLUSH is far below any physical speed.
             for i in range(n):
                 for k in range(d):
                     if abs(v[e, i, k]) < VELOCITY_FLUSH:
@@ -1104,10 +1103,13 @@ def compiled_entry(dispatcher, args: tuple, literal_args: tuple = ()):
     arguments at the indices ``literal_args`` are compiled in as constants (``numba.literally``).
 
     A numba dispatcher resolves the types of its arguments on every call: for the env step
-    kernel's 23 arguments (two of them tuples of arrays) that took 1.0 us of a 3.9 us call
+    kernel's arguments (two of them tuples of arrays) that took 1.0 us of a 3.9 us call
     (docs/benchmarks.md). ``Dispatcher.compile(signature)`` compiles, or loads from the cache, the
     specialisation for the types of ``args`` and returns its entry point, which skips that step;
     any other return falls back to the dispatcher itself.
+
+    The entry point checks an argument's item size but not its dtype or layout: a caller must keep
+    passing the very arrays it bound (updated in place) or rebind when one is replaced.
     """
     signature = tuple(numba.types.literal(a) if i in literal_args else numba.typeof(a)
                       for i, a in enumerate(args))

@@ -28,7 +28,7 @@ from particle_gym.physics.validation import check_choice, check_int, check_posit
 
 # Batches at least this large are stepped with threads over the batch axis, if they make two
 # blocks or more (the threads share out blocks of kernels.lane_width systems). Threads pay from
-# 4 one-lane blocks on an idle machine (benchmarks/bench_core.py, docs/benchmarks.md section 2),
+# 8 one-lane blocks on an idle machine (benchmarks/bench_core.py, docs/benchmarks.md section 2),
 # but stall for milliseconds when another process holds a core; 64 keeps small batches serial.
 PARALLEL_MIN_ENVS = 64
 
@@ -84,10 +84,12 @@ class ParticleSystem:
         self._force = np.zeros(shape)
         self._accel = np.zeros(shape)
         self._advance_call = None  # the compiled step, bound at the first ``step``
+        self._bound_state = (None, None, None, None)
 
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_advance_call"] = None  # a compiled entry point does not pickle
+        state["_bound_state"] = (None, None, None, None)
         return state
 
     # --- the handout's solver interface -------------------------------------------------------
@@ -149,9 +151,12 @@ class ParticleSystem:
         args = (self._method, self.x, self.v, self.t, self.control, float(h), int(num_substeps),
                 self._params, self._walls, self._scratch, self._lane_scratch, self.speed_limit,
                 self.contacts, self.healthy, self._lane_width, self.x.shape[2])
-        if self._advance_call is None:
-            # looked up once for these argument types (kernels.compiled_entry); the last two
-            # arguments, the lane width and d, are compiled in
+        state = (self.x, self.v, self.t, self.control)
+        if self._advance_call is None or any(
+                a is not b for a, b in zip(state, self._bound_state, strict=True)):
+            # looked up once for these argument types (kernels.compiled_entry), and again if a
+            # state array was replaced; the last two arguments, lane width and d, are compiled in
+            self._bound_state = state
             advance = kernels.advance_batch_parallel if self.parallel else kernels.advance_batch
             self._advance_call = kernels.compiled_entry(advance, args, (len(args) - 2,
                                                                         len(args) - 1))
