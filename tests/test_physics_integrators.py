@@ -308,3 +308,20 @@ def test_parallel_auto_needs_two_blocks_of_lanes(chain_builder):
     assert not ParticleSystem(model, width, "rk4").parallel
     assert ParticleSystem(model, width + 1, "rk4").parallel
     assert ParticleSystem(model, 64, "implicit_euler").parallel  # 64 one-system blocks
+
+
+def test_step_after_a_state_array_is_replaced(chain_builder, rng):
+    # ParticleSystem binds its compiled step to its arrays; a replaced array must be stepped too
+    model = chain_builder(2, 4).finalize()
+    a = ParticleSystem(model, 3, "rk4")
+    b = ParticleSystem(model, 3, "rk4")
+    a.step(1e-3, 2)  # binds
+    x_new = a.x + rng.normal(0.0, 0.01, a.x.shape)
+    a.x = x_new.copy()
+    b.x[:] = x_new
+    b.v[:] = a.v
+    b.t[:] = a.t
+    a.step(1e-3, 5)
+    b.step(1e-3, 5)
+    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_array_equal(a.v, b.v)
