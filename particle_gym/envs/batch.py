@@ -229,8 +229,6 @@ class ChainBatch:
         self._energy = np.zeros((num_envs, 3))
         self.energy_budget = np.zeros(num_envs)
         self.energy_slack = self._energy_slack()
-        # threads over the batch: the system's choice (parallel="auto": physics.system.use_threads)
-        self._parallel = self.system.parallel
         self._step_call = self._score_call = None  # bound at the first step (_bind_kernels)
 
     # --- limits ----------
@@ -247,6 +245,11 @@ class ChainBatch:
         a_max = (p.gravity + p.max_force / p.particle_mass
                  + 2 * p.spring_stiffness * diag / p.particle_mass)
         return 10.0 * math.sqrt(2.0 * a_max * diag) + 1.0
+
+    @property
+    def _parallel(self) -> bool:
+        """Threads over the batch: the system's choice (parallel="auto": system.use_threads)."""
+        return self.system.parallel
 
     def _bind_kernels(self) -> None:
         """The two compiled calls of a step with their arguments, bound at the first step.

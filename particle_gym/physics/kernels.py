@@ -289,6 +289,17 @@ def _normals_orthogonal_or_parallel(normal):
     return True
 
 
+@njit(inline="always", **_LANE_FLAGS)
+def _wall_depths(x, i, point, normal, w, depth, width, dim):
+    """Signed depth (X - P) . N (m) of particle i in front of wall w, for every lane into
+    ``depth`` (W,); negative behind the wall. Inlined, so constant ``width``, ``dim`` carry over."""
+    for lane in range(width):
+        depth[lane] = 0.0
+    for k in range(dim):
+        for lane in range(width):
+            depth[lane] += (x[i, k, lane] - point[w, k]) * normal[w, k]
+
+
 @njit(**_LANE_FLAGS)
 def collide_substep(x, v, v_start, h, walls, contacts, tmp, width, dim):
     """Collisions at the end of a substep of ``h`` seconds: ``collide`` with the impact speed
@@ -327,11 +338,7 @@ def collide_substep(x, v, v_start, h, walls, contacts, tmp, width, dim):
     for w in range(normal.shape[0]):
         for i in range(n):
             # detection for all lanes at once; the response only where a lane is near the wall
-            for lane in range(width):
-                depth[lane] = 0.0
-            for k in range(d):
-                for lane in range(width):
-                    depth[lane] += (x[i, k, lane] - point[w, k]) * normal[w, k]
+            _wall_depths(x, i, point, normal, w, depth, width, d)
             for lane in range(width):
                 if depth[lane] < eps:
                     vn = 0.0
@@ -361,11 +368,7 @@ def collide_substep(x, v, v_start, h, walls, contacts, tmp, width, dim):
         penetrating = False
         for w in range(normal.shape[0]):
             for i in range(n):
-                for lane in range(width):
-                    depth[lane] = 0.0
-                for k in range(d):
-                    for lane in range(width):
-                        depth[lane] += (x[i, k, lane] - point[w, k]) * normal[w, k]
+                _wall_depths(x, i, point, normal, w, depth, width, d)
                 for lane in range(width):
                     if depth[lane] < -PENETRATION_TOLERANCE:
                         penetrating = True
