@@ -28,8 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     acc.add_argument("--out", default="docs", help="output directory (default: docs)")
     acc.add_argument("--scenes", nargs="+", metavar="NAME",
                      help="only these scenes (swing, swing_stiff, damped_0.1, damped_1, "
-                     "damped_10, bounce, env_free, env_default; with --quick: swing, bounce, "
-                     "env_free, env_default)")
+                     "damped_10, bounce, env_free, env_default, drag_floor; with --quick: "
+                     "swing, bounce, env_free, env_default)")
     acc.add_argument("--integrators", nargs="+", metavar="NAME",
                      help="only these integrators (default: all of physics.INTEGRATORS)")
     acc.add_argument("--repeats", type=int, default=None,

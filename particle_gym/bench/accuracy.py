@@ -176,30 +176,194 @@ def _damped(t, zeta, omega, u0):
     return a * math.exp(l1 * t) + (u0 - a) * math.exp(l2 * t)
 
 
-def bounce_check(kr: float = 0.8, h0: float = 1.0, bounces: int = 4) -> float:
-    """max relative error of the event-located reference's apex heights after each bounce of a
-    ball against k_r^(2n) h0. The apex of flight n is the height where v_y = 0:
-    y + v_y^2/(2 g) at any action boundary of that flight."""
+def _check_scene(model, x0, v0, controls, ctrl_dt: float = 0.05, name: str = "check") -> Scene:
+    """A scene for a closed-form check; controls (num_actions, n, d) N."""
+    x0 = np.array(x0, dtype=np.float64).reshape(model.num_particles, model.dim)
+    v0 = np.array(v0, dtype=np.float64).reshape(model.num_particles, model.dim)
+    return Scene(name, "", model, x0, v0, np.asarray(controls, dtype=np.float64), ctrl_dt)
+
+
+def drop_check(kr: float = 0.8, h0: float = 1.0, rest_speed: float = ref.REST_SPEED,
+               t_end: float = 5.0) -> dict:
+    """A ball dropped from ``h0`` (m) at rest onto a floor of restitution ``kr``, against the
+    closed form. Impact n (n = 0, 1, ...) comes at speed u_n = k_r^n sqrt(2 g h0) and time
+    t_0 = sqrt(2 h0 / g), t_(n+1) = t_n + 2 u_(n+1) / g; it is a bounce while u_n >
+    ``rest_speed`` (N of them), then arrival N ends in contact and the ball lies still.
+
+    Returns {"bounces", "expected_bounces", "rests" (entries into contact), "lifts",
+    "apex_error": max relative error of the apex after every bounce against k_r^(2(n+1)) h0,
+    the apex being y + |v|^2/(2 g) (energy per unit mass over g, constant in flight) right after
+    the bounce and at every action boundary of the flight that follows it,
+    "time_error": max |t - closed form| (s) over the bounces and the final arrival,
+    "rest_offset": max |y| and |v| (m, m/s) at the action boundaries after the arrival}.
+    """
     g = 9.81
     b = ModelBuilder(dim=2)
     b.add_particle([0.0, h0], 1.0)
     b.add_gravity([0.0, -g])
     b.add_wall([0.0, 0.0], [0.0, 1.0], restitution=kr)
     model = b.finalize()
-    t_end = 3.0  # 4 bounces of a 1 m drop end by 2.3 s
     actions = int(round(t_end / 0.05))
-    scene = Scene("ball", "", model, model.initial_position.copy(), np.zeros((1, 2)),
-                  np.zeros((actions, 1, 2)), 0.05)
-    r = ref.solve(scene)
-    # energy per unit mass g y + v^2/2 = g * apex, constant between impacts
-    apex = r.x[:, 0, 1] + (r.v[:, 0, 1] ** 2 + r.v[:, 0, 0] ** 2) / (2.0 * g)
-    levels = []
-    for a in apex:
-        if not levels or abs(a - levels[-1]) > 1e-6:
-            levels.append(a)
-    levels = np.array(levels[1:bounces + 1])
-    expected = kr ** (2 * np.arange(1, len(levels) + 1)) * h0
-    return float(np.abs(levels / expected - 1.0).max())
+    r = ref.solve(_check_scene(model, [0.0, h0], [0.0, 0.0], np.zeros((actions, 1, 2))),
+                  rest_speed=rest_speed)
+    u0 = math.sqrt(2.0 * g * h0)
+    expected, times = 0, [math.sqrt(2.0 * h0 / g)]
+    while u0 * kr ** expected > rest_speed:
+        expected += 1
+        times.append(times[-1] + 2.0 * u0 * kr ** expected / g)
+    bounces = r.events_of("bounce")
+    rests = r.events_of("rest")
+    located = [e.t for e in bounces + rests[:1]]
+    time_error = (max(abs(a - b) for a, b in zip(located, times, strict=False))
+                  if located else math.inf)
+    t = 0.05 * np.arange(actions + 1)
+    apex_error = 0.0
+    for n, e in enumerate(bounces):
+        exact = kr ** (2 * (n + 1)) * h0
+        apex = [e.normal_velocity_after ** 2 / (2.0 * g)]  # y = 0, v_x = 0 at the bounce
+        t_next = bounces[n + 1].t if n + 1 < len(bounces) else (rests[0].t if rests else t_end)
+        flight = (t > e.t) & (t < t_next)
+        apex += list(r.x[flight, 0, 1] + (r.v[flight, 0] ** 2).sum(axis=1) / (2.0 * g))
+        apex_error = max(apex_error, float(np.abs(np.array(apex) / exact - 1.0).max()))
+    after = t > rests[0].t if rests else np.zeros(actions + 1, dtype=bool)
+    rest_offset = (float(max(np.abs(r.x[after, 0, 1]).max(), np.abs(r.v[after]).max()))
+                   if after.any() else math.inf)
+    return {"bounces": len(bounces), "expected_bounces": expected, "rests": len(rests),
+            "lifts": r.liftoffs, "apex_error": apex_error, "time_error": time_error,
+            "rest_offset": rest_offset}
+
+
+def bounce_check(kr: float = 0.8, h0: float = 1.0) -> float:
+    """max relative error of the reference's apex heights after every bounce of a ball dropped
+    from ``h0`` against k_r^(2n) h0 (``drop_check``)."""
+    return drop_check(kr, h0)["apex_error"]
+
+
+def sliding_check(drag: float = 0.0, t_end: float = 1.0) -> dict:
+    """A block of three 0.1 kg particles joined by damped springs at their rest length
+    (ks = 100 N/m, kd = 0.5 N s/m, 0.2 m), lying at rest on a floor under gravity and viscous
+    drag ``drag`` (N s/m), each pushed by F = (0.3, 0.5) N (the vertical part below m g =
+    0.981 N, so every particle stays pressed). The push per unit mass is uniform, so the springs
+    stay at rest length and every particle slides by s(t) along x:
+    m s'' = F_x - k s', s = F_x t^2 / (2 m) for k = 0, else (F_x / k) (t - (m / k)(1 - e^(-k t/m))).
+
+    Returns {"position_error": max |x - x0 - (s, 0)| (m) over the action boundaries,
+    "height": max |y| (m; exactly 0 in the model), "in_contact": every particle in contact with
+    the floor at every action boundary from t = 0, "events": events after t = 0}.
+    """
+    m, fx, fy = 0.1, 0.3, 0.5
+    b = ModelBuilder(dim=2)
+    for i in range(3):
+        b.add_particle([0.2 * i, 0.0], m)
+    for i in range(2):
+        b.add_spring(i, i + 1, stiffness=100.0, damping=0.5, rest_length=0.2)
+    b.add_gravity([0.0, -9.81])
+    if drag > 0.0:
+        b.add_drag(drag)
+    b.add_wall([0.0, 0.0], [0.0, 1.0], restitution=0.8)
+    model = b.finalize()
+    actions = int(round(t_end / 0.05))
+    controls = np.tile([fx, fy], (actions, 3, 1))
+    x0 = model.initial_position.copy()
+    r = ref.solve(_check_scene(model, x0, np.zeros((3, 2)), controls))
+    t = 0.05 * np.arange(actions + 1)
+    if drag > 0.0:
+        s = fx / drag * (t - m / drag * (1.0 - np.exp(-drag * t / m)))
+    else:
+        s = fx * t ** 2 / (2.0 * m)
+    exact = x0[None, :, :] + np.stack([s, np.zeros_like(s)], axis=1)[:, None, :]
+    floor = frozenset((i, 0) for i in range(3))
+    return {"position_error": float(np.abs(r.x - exact).max()),
+            "height": float(np.abs(r.x[:, :, 1]).max()),
+            "in_contact": all(c == floor for c in r.contacts),
+            "events": sum(e.t > 0.0 for e in r.events)}
+
+
+def incline_check(theta_deg: float = 30.0, speed_up: float = 1.0, t_end: float = 0.6) -> dict:
+    """A 0.1 kg particle on a frictionless plane inclined at ``theta_deg`` under gravity, started
+    at s0 = 1 m along it moving up the slope at ``speed_up`` (m/s): it slows, turns and slides
+    down, in contact throughout, s(t) = s0 + u t - g sin(theta) t^2 / 2 along
+    (cos theta, sin theta) (the normal acceleration -g cos(theta) always presses it on).
+
+    Returns {"position_error" (m), "velocity_error" (m/s): max over the action boundaries,
+    "depth": max |d| (m) off the plane, "in_contact": in contact at every boundary,
+    "events": events after t = 0}.
+    """
+    g, th = 9.81, math.radians(theta_deg)
+    along = np.array([math.cos(th), math.sin(th)])
+    normal = np.array([-math.sin(th), math.cos(th)])
+    b = ModelBuilder(dim=2)
+    b.add_particle(along, 0.1)
+    b.add_gravity([0.0, -g])
+    b.add_wall([0.0, 0.0], normal, restitution=0.5)
+    model = b.finalize()
+    actions = int(round(t_end / 0.05))
+    r = ref.solve(_check_scene(model, along, speed_up * along, np.zeros((actions, 1, 2))))
+    t = 0.05 * np.arange(actions + 1)
+    s = 1.0 + speed_up * t - 0.5 * g * math.sin(th) * t ** 2
+    u = speed_up - g * math.sin(th) * t
+    return {"position_error": float(np.abs(r.x[:, 0] - s[:, None] * along).max()),
+            "velocity_error": float(np.abs(r.v[:, 0] - u[:, None] * along).max()),
+            "depth": float(np.abs(r.x[:, 0] @ model.wall_normal[0]).max()),
+            "in_contact": all(c == frozenset({(0, 0)}) for c in r.contacts),
+            "events": sum(e.t > 0.0 for e in r.events)}
+
+
+def liftoff_check(amplitude: float = 2.0, frequency: float = 0.5, t_end: float = 1.0) -> dict:
+    """A 0.1 kg particle at rest on a floor under gravity and an upward wind
+    f_y = A sin(omega t) (A = ``amplitude`` N, omega = 2 pi ``frequency``). It stays in contact
+    until the unconstrained normal acceleration A sin(omega t) / m - g turns positive, at
+    t_L = asin(m g / A) / omega, then flies: with y(t_L) = y'(t_L) = 0,
+    y = -(A / (m omega^2)) (sin omega t - sin omega t_L) + (A / (m omega)) cos(omega t_L)
+    (t - t_L) - g (t - t_L)^2 / 2 (positive to t_end for the defaults).
+
+    Returns {"lift_time_error": |t_lift - t_L| (s), "lifts", "position_error": max |y - y(t)|
+    (m) over the action boundaries after t_L, "resting_height": max |y| before t_L (m)}.
+    """
+    m, g = 0.1, 9.81
+    omega = 2.0 * math.pi * frequency
+    b = ModelBuilder(dim=2)
+    b.add_particle([0.0, 0.0], m)
+    b.add_gravity([0.0, -g])
+    b.add_wind([0.0, 0.0], [0.0, amplitude], frequency)
+    b.add_wall([0.0, 0.0], [0.0, 1.0], restitution=0.8)
+    model = b.finalize()
+    actions = int(round(t_end / 0.05))
+    r = ref.solve(_check_scene(model, [0.0, 0.0], [0.0, 0.0], np.zeros((actions, 1, 2))))
+    t_lift = math.asin(m * g / amplitude) / omega
+    lifts = r.events_of("lift")
+    t = 0.05 * np.arange(actions + 1)
+    tau = t - t_lift
+    y = (-(amplitude / (m * omega ** 2)) * (np.sin(omega * t) - math.sin(omega * t_lift))
+         + amplitude / (m * omega) * math.cos(omega * t_lift) * tau - 0.5 * g * tau ** 2)
+    after = t > t_lift
+    return {"lift_time_error": abs(lifts[0].t - t_lift) if lifts else math.inf,
+            "lifts": len(lifts),
+            "position_error": float(np.abs(r.x[after, 0, 1] - y[after]).max()),
+            "resting_height": float(np.abs(r.x[~after, 0, 1]).max())}
+
+
+def contact_checks() -> list[tuple[str, str]]:
+    """The contact checks above as (what, result) rows of the report."""
+    drop = drop_check()
+    rows = [("ball dropped from 1 m on a floor, k_r = 0.8, vs closed form",
+             f"{drop['bounces']} bounces (closed form {drop['expected_bounces']}), then at rest "
+             f"(|y|, |v| <= {drop['rest_offset']:.1e}); max relative apex error "
+             f"{drop['apex_error']:.1e}, impact times within {drop['time_error']:.1e} s")]
+    for drag in (0.0, 0.05):
+        r = sliding_check(drag)
+        rows.append((f"3-particle block pushed along a floor, drag {drag:g} N s/m",
+                     f"max position error {r['position_error']:.1e} m, max |y| "
+                     f"{r['height']:.1e} m, in contact throughout: {r['in_contact']}"))
+    r = incline_check()
+    rows.append(("particle sliding on a frictionless 30 degree incline",
+                 f"max position error {r['position_error']:.1e} m, max depth "
+                 f"{r['depth']:.1e} m"))
+    r = liftoff_check()
+    rows.append(("particle lifted off a floor by a growing wind A sin(omega t)",
+                 f"lift-off time error {r['lift_time_error']:.1e} s (the 1e-9 m/s^2 "
+                 f"lift-off threshold), max position error {r['position_error']:.1e} m"))
+    return rows
 
 
 # --- plots and report --------------------------------------------------------------------------
@@ -454,15 +618,17 @@ def write_report(path: str, figdir: str, scenes, runs_by_scene, checks, floors, 
         "## References and their checks",
         "",
         "`scipy.integrate.solve_ivp(method=\"DOP853\", rtol=atol=1e-12)` on dy/dt = [v, f/m], "
-        "restarted at every action boundary; walls as events, the response V' = V_T - k_r V_N "
-        "applied at the located impact (`particle_gym/bench/reference.py`).",
+        "restarted at every action boundary and at every located contact event: impacts "
+        "(V' = V_T - k_r V_N above the rest speed), slow arrivals into sliding contact and "
+        "lift-offs (`particle_gym/bench/reference.py`).",
         "",
         "| check | result |",
         "|---|---|",
     ]
     for name, value in checks or [("closed-form checks", "skipped (--quick)")]:
         lines.append(f"| {name} | {value} |")
-    lines += ["", "| scene | what | duration | impacts | reference 1e-12 vs 1e-13 (m) |",
+    lines += ["", "| scene | what | duration | bounces / contact entries / lift-offs | "
+              "reference 1e-12 vs 1e-13 (m) |",
               "|---|---|---:|---:|---:|"]
     for s in scenes:
         lines.append(f"| `{s.name}` | {s.title} | {s.duration:g} s | {floors[s.name][1]} | "
@@ -573,10 +739,9 @@ def run(scene_names=None, integrators=None, quick=False, repeats=5, out="docs",
             checks.append((f"DOP853 vs closed form, damped two-particle spring, zeta = {zeta:g}",
                            f"max error {err:.1e} of the initial stretch"))
             log(f"reference check: oscillator zeta={zeta}: {err:.2e}")
-        err = bounce_check()
-        checks.append(("event-located DOP853 vs k_r^(2n) h0, ball dropped from 1 m, 4 bounces",
-                       f"max relative apex error {err:.1e}"))
-        log(f"reference check: bounce heights: {err:.2e}")
+        checks += contact_checks()
+        for name, value in checks[3:]:
+            log(f"reference check: {name}: {value}")
 
     runs_by_scene, floors = {}, {}
     for s in scenes:
@@ -584,10 +749,12 @@ def run(scene_names=None, integrators=None, quick=False, repeats=5, out="docs",
         reference = ref.solve(s, 1e-12)
         finer = ref.solve(s, 1e-13)
         floor = float(np.abs(reference.x[-1] - finer.x[-1]).max())
-        floors[s.name] = (floor, reference.impacts, max(s.kinetic(v) for v in reference.v))
+        events = f"{reference.impacts} / {reference.resting_arrivals} / {reference.liftoffs}"
+        floors[s.name] = (floor, events, max(s.kinetic(v) for v in reference.v))
         energy_scale = max(s.kinetic(v) for v in reference.v)
-        log(f"{s.name}: reference in {time.perf_counter() - t0:.1f} s, {reference.impacts} "
-            f"impacts, 1e-12 vs 1e-13 differ by {floor:.1e} m, energy scale {energy_scale:.3g} J")
+        log(f"{s.name}: reference in {time.perf_counter() - t0:.1f} s, {events} bounces / "
+            f"contact entries / lift-offs, 1e-12 vs 1e-13 differ by {floor:.1e} m, energy scale "
+            f"{energy_scale:.3g} J")
         runs = []
         for name in integrators:
             system = ParticleSystem(s.model, 1, name)

@@ -22,8 +22,11 @@ Scenes (all 2-D, SI units):
 * ``env_default``: the envs' default scene (``ChainReachParams()``: 4 particles of 0.1 kg,
   ks = 100 N/m, kd = 0.5 N s/m, rest 0.2 m, gravity 9.81, drag 0.05, the 2 m box, k_r = 0.8,
   ctrl_dt = 0.05 s) with random actions (seed 0) times max_force on every particle, started at
-  mid-height so that its impacts are clean (no resting contact, which the event-located
-  reference cannot follow); 1 s.
+  mid-height (its 4 impacts are all bounces); 1 s.
+* ``drag_floor``: the same chain lying straight on the floor at rest, its last particle pulled
+  by a constant (0.4, 0.3) N (the vertical part below its weight m g = 0.981 N, and the springs
+  horizontal: every particle stays in sliding contact with the floor), 1 s; it slides ~0.4 m and
+  stays clear of the side walls.
 """
 
 from __future__ import annotations
@@ -183,6 +186,26 @@ def env_default(duration: float = 1.0, seed: int = 0, walls: bool = True) -> Sce
                  size=float(max(params.box_size)))
 
 
+DRAG_FORCE = (0.4, 0.3)  # N on the last particle of ``drag_floor``
+
+
+def drag_floor(duration: float = 1.0) -> Scene:
+    from particle_gym.envs.batch import ChainReachParams, ReachBatch
+
+    params = ChainReachParams()
+    model = ReachBatch(1, params).model
+    x0 = model.initial_position.copy()
+    x0[:, 1] = 0.0  # on the floor (the box is [-w/2, w/2] x [0, h])
+    n, d = x0.shape
+    actions = int(round(duration / params.ctrl_dt))
+    controls = np.zeros((actions, n, d))
+    controls[:, -1, :2] = DRAG_FORCE
+    title = (f"the envs' default chain lying on the floor, its last particle pulled by "
+             f"{DRAG_FORCE} N: sliding contact, {duration:g} s")
+    return Scene("drag_floor", title, model, x0, np.zeros((n, d)), controls, params.ctrl_dt,
+                 size=float(max(params.box_size)))
+
+
 def all_scenes(quick: bool = False) -> list[Scene]:
     """Every scene with its substep grid; ``quick``: four scenes, short, a coarse grid."""
     if quick:
@@ -201,10 +224,11 @@ def all_scenes(quick: bool = False) -> list[Scene]:
         bounce(),
         env_default(walls=False),
         env_default(),
+        drag_floor(),
     ]
     for s in scenes:
         s.substeps = sqrt2_grid(1, 4096 if s.name == "swing_stiff" else 2048)
-        if s.name.startswith("env_"):
+        if s.name.startswith("env_") or s.name == "drag_floor":
             from particle_gym.envs.batch import ChainParams
 
             # the envs' current default substeps too, for comparison
