@@ -3,8 +3,8 @@
 Stable-Baselines3 cannot train on a Gymnasium ``VectorEnv`` directly: it has its own ``VecEnv``
 API (SB3 issues #1608 and #1745), and wrapping our single env N times in SB3's ``DummyVecEnv``
 pays a Python round trip per sub-environment per step. :class:`ChainSB3VecEnv` speaks SB3's API
-over our native :class:`~particle_gym.envs.vector.ChainVectorEnv` in ``SAME_STEP`` autoreset mode,
-so each step is one call into the compiled core for the whole batch; the only per-environment
+over our native :class:`~particle_gym.envs.vector.ParticleVectorEnv` in ``SAME_STEP`` autoreset
+mode, so each step is one call into the compiled core for the whole batch; the only per-environment
 Python work is building the list of info dicts SB3's API requires and resetting the envs that
 just ended::
 
@@ -120,7 +120,7 @@ class ChainSB3VecEnv(VecEnv):
     share one batch object, so attributes read with :meth:`get_attr` are common to every index.
 
     Args:
-        vector_env: a :class:`~particle_gym.envs.vector.ChainVectorEnv` (or any Gymnasium
+        vector_env: a :class:`~particle_gym.envs.vector.ParticleVectorEnv` (or any Gymnasium
             ``VectorEnv`` with ``Box`` spaces and ``metadata["autoreset_mode"] == SAME_STEP`` that
             accepts a list of per-env seeds in ``reset``).
         obs_dtype: ``np.float32`` (default, what SB3 computes in) or ``np.float64``.

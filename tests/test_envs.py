@@ -976,15 +976,3 @@ def test_render_fps_is_one_over_ctrl_dt(env_id):
             assert params(env).ctrl_dt == ctrl_dt
         assert env.metadata["render_fps"] == pytest.approx(expected, rel=1e-12)
         assert env.unwrapped.metadata["render_fps"] == pytest.approx(expected, rel=1e-12)
-
-
-def test_reach_info_written_out_equals_the_generic_info():
-    # ReachBatch._info is ChainBatch._info written out for speed: they must not drift apart
-    env = gym.make(REACH)
-    env.reset(seed=0)
-    batch = env.unwrapped.batch
-    batch.advance(np.full(env.action_space.shape, 0.3), single=True)
-    row = batch.out[0].tolist()
-    generic = particle_gym.envs.batch.ChainBatch._info(batch, row)
-    fast = batch._info(row)
-    assert list(fast) == list(generic) and fast == generic

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem, kernels
+from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
 
 TOL = dict(rtol=1e-12, atol=1e-12)
 # the methods the oracle below implements (implicit_euler's linear solve is not re-derived here)
@@ -98,7 +98,7 @@ def oracle_forces(scene: dict, x, v, t: float, ctrl) -> np.ndarray:
         dv = np.array(v[a]) - np.array(v[b])  # Vv = v_a - v_b
         length = math.sqrt(dx @ dx)
         if length < 1e-12:
-            continue  # direction undefined: the spring adds nothing (documented in kernels)
+            continue  # direction undefined: the spring adds nothing (documented in physics.forces)
         # f_a = -[ks (|Vx| - r) + kd (Vv . Vx)/|Vx|] Vx/|Vx|,  f_b = -f_a
         f_a = -(ks * (length - rest) + kd * (dv @ dx) / length) * dx / length
         f[a] += f_a
@@ -116,7 +116,7 @@ def oracle_collide(scene, x, v, v_start, h):
     of the substep.
 
     Handout detection and response V' = V_T - k_r V_N, with the two refinements documented in
-    ``kernels.collide_substep``: V_N is the normal speed at the wall, |V_N,wall|^2 = V_N^2 - 2 a_N D
+    ``physics.collisions.collide``: V_N is the normal speed at the wall, |V_N,wall|^2 = V_N^2 - 2 a_N D
     for a particle found a depth D behind it (a_N = N.(V - V_start)/h), and resting contact
     (k_r = 0) when that is <= 0 or the inbound speed is at most 3 times what the substep added.
     Then, for walls meeting at less than 90 degrees, passes over the walls repeat until the
@@ -172,7 +172,7 @@ def oracle_substep(scene, method, x, v, t, ctrl, h):
         v1 = v + h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
     elif method == "verlet":
         # velocity Verlet: x1 = x + h v + h^2/2 a0, v1 = v + h/2 (a0 + a1); the velocity-dependent
-        # forces in a1 see the Euler-predicted v + h a0 (documented in kernels._advance_lanes)
+        # forces in a1 see the Euler-predicted v + h a0 (documented in physics.integrators.verlet)
         a0 = acc(x, v, t)
         x1 = x + h * v + 0.5 * h * h * a0
         v1 = v + 0.5 * h * (a0 + acc(x1, v + h * a0, t + h))
@@ -186,19 +186,18 @@ def oracle_substep(scene, method, x, v, t, ctrl, h):
 @pytest.mark.parametrize("dim", [2, 3])
 def test_forces_equal_oracle(rng, dim):
     scene = random_scene(rng, dim)
-    model = build(scene)
-    params = model.kernel_arrays
+    system = ParticleSystem(build(scene), num_envs=1)
+    system.control[0] = np.array(scene["ctrl"])
     for t in (0.0, 0.37, 2.9):
         x = np.array(scene["x"]) + rng.normal(0.0, 0.1, (6, dim))
         v = np.array(scene["v"]) + rng.normal(0.0, 1.0, (6, dim))
-        ctrl = np.array(scene["ctrl"])
-        f = np.full((6, dim), np.nan)  # the kernel must overwrite, not add to, the accumulator
-        a = np.full((6, dim), np.nan)
-        kernels.accumulate_forces(x, v, t, ctrl, params, f)
-        expected = oracle_forces(scene, x, v, t, ctrl)
+        # each call starts from cleared accumulators: the same buffer, a new state every time
+        f = system.forces(x[None], v[None], np.array([t]))[0]
+        expected = oracle_forces(scene, x, v, t, np.array(scene["ctrl"]))
         np.testing.assert_allclose(f, expected, **TOL)
-        kernels.accelerations(x, v, t, ctrl, params, f, a)
-        np.testing.assert_allclose(a, expected / np.array(scene["mass"])[:, None], **TOL)
+        dydt = system.deriv_eval(np.concatenate([x.ravel(), v.ravel()]), t)
+        np.testing.assert_allclose(dydt[6 * dim:].reshape(6, dim),
+                                   expected / np.array(scene["mass"])[:, None], **TOL)
     # each force type contributes (else the comparison above proves less than it seems)
     assert np.abs(expected).min() > 1e-3
 

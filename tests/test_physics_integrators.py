@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem, kernels
+from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
+from particle_gym.physics.lanes import LANE_WIDTH, lane_width
 
 # ------------------------------------------------------------------------------------------------
 # (a) two particles on a damped spring, moving along a tilted line in 3-D. The stretch
@@ -262,8 +263,8 @@ def test_solve_ivp_drives_the_interface_and_agrees_with_rk4(chain_builder, dim):
 # ------------------------------------------------------------------------------------------------
 # A batch is a loop of single systems, bit for bit.
 
-# 6 envs: one-lane blocks; LANE_WIDTH + 5: a full block and a padded one (kernels.py, "Lanes")
-@pytest.mark.parametrize("num_envs", [6, kernels.LANE_WIDTH + 5])
+# 6 envs: one-lane blocks; LANE_WIDTH + 5: a full block and a padded one (lanes.py, "Lanes")
+@pytest.mark.parametrize("num_envs", [6, LANE_WIDTH + 5])
 @pytest.mark.parametrize("parallel", [False, True])
 @pytest.mark.parametrize("method", list(INTEGRATORS))
 def test_batch_equals_loop_of_single_systems_bitwise(chain_builder, rng, method, parallel,
@@ -301,10 +302,10 @@ def test_batch_equals_loop_of_single_systems_bitwise(chain_builder, rng, method,
 def test_parallel_auto_needs_two_blocks_of_lanes(chain_builder):
     # threads share out blocks of lanes; one block (here up to LANE_WIDTH envs) stays serial
     model = chain_builder(2, 4).finalize()
-    width = kernels.LANE_WIDTH
-    assert kernels.lane_width(width // 2 - 1, INTEGRATORS["rk4"].code) == 1
-    assert kernels.lane_width(width // 2, INTEGRATORS["rk4"].code) == width
-    assert kernels.lane_width(1024, INTEGRATORS["implicit_euler"].code) == 1
+    width = LANE_WIDTH
+    assert lane_width(width // 2 - 1, "rk4") == 1
+    assert lane_width(width // 2, "rk4") == width
+    assert lane_width(1024, "implicit_euler") == 1
     assert not ParticleSystem(model, width, "rk4").parallel
     assert ParticleSystem(model, width + 1, "rk4").parallel
     assert ParticleSystem(model, 64, "implicit_euler").parallel  # 64 one-system blocks

@@ -228,8 +228,13 @@ def test_model_holds_only_what_the_scene_needs():
     model = b.finalize()
     assert model.dim == 2
     assert model.initial_position.shape == (2, 2)  # a 2-D scene stores two coordinates
-    for name in ["gravity", "attractor_center", "wind_base", "wind_amplitude", "wall_point",
-                 "wall_normal"]:
+    # a kind of object the scene does not have is no bundle at all, so no loop is compiled for it
+    for name in ["gravity", "drag", "attractors", "winds", "walls"]:
+        assert getattr(model, name) is None, name
+    assert model.springs.stiffness.shape == (1,)
+    # the first version's flat names read as empty arrays of the right shape
+    for name in ["gravity_acceleration", "attractor_center", "wind_base", "wind_amplitude",
+                 "wall_point", "wall_normal"]:
         assert getattr(model, name).shape == (0, 2), name
     for name in ["drag_coefficient", "attractor_strength", "wind_angular_frequency",
                  "wall_restitution"]:
@@ -244,14 +249,18 @@ def test_model_is_frozen_and_steps_do_not_mutate_it():
     b.add_gravity([0.0, 0.0, -9.81])
     b.add_box([-5.0] * 3, [5.0] * 3, restitution=0.5)
     model = b.finalize()
-    before = {k: v.copy() for k, v in model.__dict__.items() if isinstance(v, np.ndarray)}
+    before = {f"{name}.{field}": value.copy()
+              for name, bundle in model._asdict().items() if bundle is not None
+              for field, value in bundle._asdict().items() if isinstance(value, np.ndarray)}
+    assert len(before) == 4 + 1 + 4 + 3  # particles, gravity, springs, walls
     with pytest.raises(ValueError, match="read-only"):
-        model.particle_mass[0] = 5.0
+        model.particles.mass[0] = 5.0
     with pytest.raises(AttributeError):
-        model.dim = 2
+        model.springs = None
     system = ParticleSystem(model, num_envs=2)
     system.step(1e-2, 50)
     for k, v in before.items():
-        np.testing.assert_array_equal(getattr(model, k), v, err_msg=k)
+        name, field = k.split(".")
+        np.testing.assert_array_equal(getattr(getattr(model, name), field), v, err_msg=k)
     # the state moved, and it is the system's, not the model's
     assert not np.array_equal(system.x[0], model.initial_position)

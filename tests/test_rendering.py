@@ -26,7 +26,7 @@ from particle_gym.envs.rendering import (
     TAIL_COLOUR,
     TARGET_COLOUR,
     WALL_COLOUR,
-    ChainRenderer,
+    Renderer,
 )
 
 REACH = "particle_gym/ChainReach-v0"
@@ -323,10 +323,10 @@ def test_renderer_rejects_bad_arguments():
     env = gym.make(REACH)
     batch = env.unwrapped.batch
     with pytest.raises(ValueError, match="render_mode"):
-        ChainRenderer(batch, "rgb", 20.0)
+        Renderer(batch, "rgb", 20.0)
     with pytest.raises(ValueError, match="fps"):
-        ChainRenderer(batch, "rgb_array", 0.0)
-    renderer = ChainRenderer(batch, "rgb_array", 20.0)
+        Renderer(batch, "rgb_array", 0.0)
+    renderer = Renderer(batch, "rgb_array", 20.0)
     with pytest.raises(ValueError, match=r"env_index must be an integer in \[0, 0\], got 1"):
         renderer.render(1)
     renderer.close()

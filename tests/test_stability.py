@@ -21,7 +21,10 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem, kernels
+from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
+from particle_gym.physics.implicit import assemble
+from particle_gym.physics.jit import bind
+from particle_gym.physics.lanes import Lanes, new_work
 from particle_gym.physics.substeps import (
     amplification,
     auto_substeps,
@@ -392,19 +395,23 @@ def test_5_compression_through_zero_length(integrator):
 
 
 def implicit_matrix(x, v, h, model):
-    """Dense (n d, n d) matrix A and rhs the implicit kernel assembles (chain storage)."""
+    """Dense (n d, n d) matrix A and rhs ``physics.implicit.assemble`` builds (chain storage)."""
     n, d = x.shape
-    scratch = np.zeros((kernels.NUM_SCRATCH_SLOTS, n, d))
-    kernels._implicit_rhs_and_springs(x, v, 0.0, np.zeros((n, d)), h, model.kernel_arrays,
-                                      scratch, 1, np.zeros((kernels.NUM_LANE_SLOTS, 1)))
+    work, _ = new_work(1, n, d, "implicit_euler", model.spring_ij)
+    one = Lanes(x.reshape(n, d, 1).copy(), v.reshape(n, d, 1).copy(), np.zeros((n, d, 1)),
+                np.zeros(1), np.zeros(1, dtype=np.int64))
+    scratch = work.block_scratch(0)
+    args = (model, one, float(h), scratch, d)
+    bind(assemble, args, literal_args=(4,))(*args)  # d is compile-time
+    imp = scratch.implicit
     a = np.zeros((n * d, n * d))
     for i in range(n):
-        a[i * d:(i + 1) * d, i * d:(i + 1) * d] = scratch[kernels._IMP_D:kernels._IMP_D + d, i]
+        a[i * d:(i + 1) * d, i * d:(i + 1) * d] = imp.diag[:, i]
         if i + 1 < n:
-            off = scratch[kernels._IMP_O:kernels._IMP_O + d, i]
+            off = imp.off[:, i]
             a[i * d:(i + 1) * d, (i + 1) * d:(i + 2) * d] = off
             a[(i + 1) * d:(i + 2) * d, i * d:(i + 1) * d] = off.T
-    return a, scratch[kernels._IMP_RHS].copy()
+    return a, imp.rhs.copy()
 
 
 @pytest.mark.parametrize("length", [0.0, 1e-13, 1e-9, 1e-3, 0.2, 5.0])

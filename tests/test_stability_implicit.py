@@ -1,7 +1,7 @@
 """implicit_euler and auto substeps, piece by piece.
 
 The implicit substep against an independent dense solve: the matrix built here from
-finite-difference Jacobians of ``kernels.accumulate_forces`` and ``numpy.linalg.solve``; the O(n)
+finite-difference Jacobians of ``ParticleSystem.forces`` and ``numpy.linalg.solve``; the O(n)
 block-tridiagonal path against the banded path; its order; its scratch. The Gershgorin bounds
 against the eigenvalues numpy finds for the linearised scene; ``stable_step`` against the closed
 forms of the module docstring; argument checks.
@@ -14,7 +14,14 @@ import math
 import numpy as np
 import pytest
 
-from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem, kernels
+from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
+from particle_gym.physics.implicit import (
+    implicit_euler,
+    new_implicit_scratch,
+    spring_bandwidth,
+)
+from particle_gym.physics.jit import bind
+from particle_gym.physics.lanes import Lanes, new_work
 from particle_gym.physics.substeps import (
     IMPLICIT_MAX_H_OMEGA,
     auto_substeps,
@@ -52,39 +59,45 @@ def without_damping(model):
     for (i, j), ks, r in zip(model.spring_ij, model.spring_stiffness, model.spring_rest_length,
                              strict=True):
         b.add_spring(int(i), int(j), stiffness=ks, damping=0.0, rest_length=r)
-    for g in model.gravity:
+    for g in model.gravity_acceleration:
         b.add_gravity(g)
     return b.finalize()
+
+
+def forces(model, x, v, t):
+    """The force f (n, d) N on one system at x, v (n, d), time t (s), without control."""
+    return ParticleSystem(model).forces(x[None], v[None], np.array([t]))[0].copy()
 
 
 def fd_jacobian(model, x, v, wrt, t=0.0, eps=1e-6):
     """(n d, n d) central-difference Jacobian of the force with respect to x or v."""
     n, d = x.shape
     jac = np.zeros((n * d, n * d))
-    ctrl = np.zeros((n, d))
-    fp, fm = np.zeros((n, d)), np.zeros((n, d))
     for col in range(n * d):
         dx = np.zeros(n * d)
         dx[col] = eps
         dx = dx.reshape(n, d)
         if wrt == "x":
-            kernels.accumulate_forces(x + dx, v, t, ctrl, model.kernel_arrays, fp)
-            kernels.accumulate_forces(x - dx, v, t, ctrl, model.kernel_arrays, fm)
+            fp, fm = forces(model, x + dx, v, t), forces(model, x - dx, v, t)
         else:
-            kernels.accumulate_forces(x, v + dx, t, ctrl, model.kernel_arrays, fp)
-            kernels.accumulate_forces(x, v - dx, t, ctrl, model.kernel_arrays, fm)
+            fp, fm = forces(model, x, v + dx, t), forces(model, x, v - dx, t)
         jac[:, col] = (fp - fm).ravel() / (2.0 * eps)
     return jac
 
 
 def implicit_step(model, x, v, h, band, t=0.4):
+    """One ``physics.implicit.implicit_euler`` substep from (x, v) with the matrix stored for
+    block bandwidth ``band`` (any band >= the spring graph's gives the same solve)."""
     n, d = x.shape
-    slots = max(kernels.NUM_SCRATCH_SLOTS, kernels._IMP_BAND + d * (band + 1))
-    scratch = np.zeros((slots, n, d))
-    x1, v1 = x.copy(), v.copy()
-    kernels.implicit_euler_substep(x1, v1, t, np.zeros((n, d)), h, model.kernel_arrays, scratch,
-                                   band, np.zeros((kernels.NUM_LANE_SLOTS, 1)))
-    return x1, v1
+    work, _ = new_work(1, n, d, "rk4", model.spring_ij)
+    implicit = new_implicit_scratch(1, n, d, band)
+    scratch = work.block_scratch(0)._replace(implicit=implicit._replace(
+        **{f: getattr(implicit, f)[0] for f in implicit._fields if f != "bandwidth"}))
+    one = Lanes(x.reshape(n, d, 1).copy(), v.reshape(n, d, 1).copy(), np.zeros((n, d, 1)),
+                np.array([t]), np.zeros(1, dtype=np.int64))
+    args = (model, one, float(h), scratch, 1, d)
+    bind(implicit_euler, args, literal_args=(4, 5))(*args)  # width and d are compile-time
+    return one.x.reshape(n, d), one.v.reshape(n, d)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -98,12 +111,11 @@ def test_implicit_substep_equals_a_dense_solve_with_fd_jacobians(rng, pairs, dim
     h, t = 0.05, 0.4
     dfdv = fd_jacobian(model, x, v, "v", t)
     dfdx = fd_jacobian(without_damping(model), x, v, "x", t)
-    f0 = np.zeros((n, dim))
-    kernels.accumulate_forces(x, v, t, np.zeros((n, dim)), model.kernel_arrays, f0)
+    f0 = forces(model, x, v, t)
     mass = np.diag(np.repeat(model.particle_mass, dim))
     dv = np.linalg.solve(mass - h * dfdv - h * h * dfdx, h * (f0.ravel() + h * dfdx @ v.ravel()))
     dv = dv.reshape(n, dim)
-    band = kernels.spring_bandwidth(model.spring_ij)
+    band = spring_bandwidth(model.spring_ij)
     assert band == (1 if pairs is CHAIN else 4)
     # central differences of a smooth force: ~1e-9 relative
     scale = np.abs(dv).max()
@@ -149,22 +161,17 @@ def test_implicit_euler_is_first_order():
 
 def test_scratch_for_a_spring_graph_that_is_not_a_chain(rng):
     model = random_model(rng, GRAPH, 3)
-    code = INTEGRATORS["implicit_euler"].code
-    assert kernels.scratch_slots(code, model.spring_ij, 3) == kernels._IMP_BAND + 3 * 5
-    assert kernels.scratch_slots(code, model.spring_ij[:5], 3) == kernels.NUM_SCRATCH_SLOTS
-    assert kernels.scratch_slots(INTEGRATORS["rk4"].code, model.spring_ij, 3) == (
-        kernels.NUM_SCRATCH_SLOTS)
+    n = model.num_particles
+    # the band of a graph of block bandwidth 4: d (b + 1) rows of n d; a chain stores none
+    work, _ = new_work(1, n, 3, "implicit_euler", model.spring_ij)
+    assert work.scratch.implicit.band.shape == (1, 3 * 5, n * 3)
+    assert work.scratch.implicit.bandwidth == 4
+    chain, _ = new_work(1, n, 3, "implicit_euler", model.spring_ij[:5])
+    assert chain.scratch.implicit.bandwidth == 1
+    assert new_work(1, n, 3, "rk4", model.spring_ij)[0].scratch.implicit is None
     system = ParticleSystem(model, integrator="implicit_euler")  # allocates what it needs
     system.step(0.01, 10)
     assert np.all(np.isfinite(system.x))
-    # a scratch too small is refused, not overrun
-    x, v = model.initial_position.copy(), model.initial_velocity.copy()
-    small = np.zeros((kernels.NUM_SCRATCH_SLOTS,) + x.shape)
-    with pytest.raises(ValueError, match="scratch too small"):
-        kernels.advance_system(code, x, v, 0.0, np.zeros_like(x), 0.01, 1, model.kernel_arrays,
-                               model.wall_arrays, small)
-    with pytest.raises(ValueError, match="slots must be >= "):
-        kernels.new_scratch(1, 6, 3, slots=3)
 
 
 # --- the bounds of substeps.py ----------------------------------------------------------------

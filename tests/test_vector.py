@@ -243,10 +243,10 @@ def test_threaded_batch_reproduces_single_envs_bitwise(mode, parallel):
 
 
 def test_parallel_argument_chooses_the_threads():
-    assert gym.make_vec(REACH, num_envs=256).unwrapped.batch._parallel
-    assert not gym.make_vec(REACH, num_envs=256, parallel=False).unwrapped.batch._parallel
-    assert gym.make_vec(REACH, num_envs=2, parallel=True).unwrapped.batch._parallel
-    assert not gym.make_vec(REACH, num_envs=2).unwrapped.batch._parallel
+    assert gym.make_vec(REACH, num_envs=256).unwrapped.batch.parallel
+    assert not gym.make_vec(REACH, num_envs=256, parallel=False).unwrapped.batch.parallel
+    assert gym.make_vec(REACH, num_envs=2, parallel=True).unwrapped.batch.parallel
+    assert not gym.make_vec(REACH, num_envs=2).unwrapped.batch.parallel
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)

@@ -520,9 +520,9 @@ def recommendation(scenes, runs_by_scene) -> list[str]:
                      f"{_fmt(r.energy_error)} | {_fmt(r.seconds_per_sim_second * 1e3)} | "
                      f"{werr} |")
     # the envs' current default, for comparison
-    from particle_gym.envs.batch import ChainParams
+    from particle_gym.envs import EnvParams
 
-    default = ChainParams()
+    default = EnvParams()
     key = (default.integrator, default.substeps)
     now, now_walls = free.get(key), walls.get(key)
     if now is not None and now.ok:

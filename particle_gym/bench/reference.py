@@ -63,7 +63,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from particle_gym.bench.scenes import Scene
-from particle_gym.physics import kernels
+from particle_gym.physics.lanes import State, batch_accelerations
 
 # m/s: an arrival at most this fast ends in contact instead of a bounce (the model's rest speed)
 REST_SPEED = 0.1
@@ -148,10 +148,14 @@ def _accelerations(model, x: np.ndarray, v: np.ndarray, t: float, ctrl: np.ndarr
     """The physics: unconstrained accelerations a = f(x, v, t) / m (n, d) m/s^2 of one system
     at positions x (n, d) m, velocities v (n, d) m/s, time t s, control force ctrl (n, d) N.
     The only call into ``particle_gym.physics`` from the reference."""
-    f = np.empty_like(x)
-    a = np.empty_like(x)
-    kernels.accelerations(x, v, t, ctrl, model.kernel_arrays, f, a)
-    return a
+    n, d = x.shape
+    state = State(np.ascontiguousarray(x).reshape(1, n, d), np.ascontiguousarray(v).reshape(
+        1, n, d), np.array([float(t)]), np.ascontiguousarray(ctrl, dtype=np.float64).reshape(
+        1, n, d))
+    f = np.empty((1, n, d))
+    a = np.empty((1, n, d))
+    batch_accelerations(model, state, f, a, d)
+    return a[0]
 
 
 class _Segment:

@@ -19,7 +19,7 @@ Scenes (all 2-D, SI units):
   5e-4 m: the final error would measure that amplification, not the integrators. At 100 N/m the
   amplification is 28.)
 * ``env_free``: ``env_default`` without its walls: the smooth part of the envs' dynamics.
-* ``env_default``: the envs' default scene (``ChainReachParams()``: 4 particles of 0.1 kg,
+* ``env_default``: the envs' default scene (ChainReach-v0's defaults: 4 particles of 0.1 kg,
   ks = 100 N/m, kd = 0.5 N s/m, rest 0.2 m, gravity 9.81, drag 0.05, the 2 m box, k_r = 0.8,
   ctrl_dt = 0.05 s) with random actions (seed 0) times max_force on every particle, started at
   mid-height (its 4 impacts are all bounces); 1 s.
@@ -89,7 +89,7 @@ class Scene:
         keep[list(self.anchors)] = False
         mass = m.particle_mass[keep]
         kinetic = 0.5 * float((mass[:, None] * v[keep] ** 2).sum())
-        gravity = m.gravity.sum(axis=0)
+        gravity = m.gravity_acceleration.sum(axis=0)
         potential = -float((mass[:, None] * x[keep] * gravity[None, :]).sum())
         i, j = m.spring_ij[:, 0], m.spring_ij[:, 1]
         length = np.linalg.norm(x[i] - x[j], axis=1)
@@ -152,57 +152,44 @@ def bounce(duration: float = 1.2) -> Scene:
                  np.zeros((actions, n, 2)), CTRL_DT, size=2.0)
 
 
-def _without_walls(model: Model) -> Model:
-    b = ModelBuilder(dim=model.dim)
-    for m, x, v in zip(model.particle_mass, model.initial_position, model.initial_velocity,
-                       strict=True):
-        b.add_particle(x, m, v)
-    for (i, j), r, ks, kd in zip(model.spring_ij, model.spring_rest_length,
-                                 model.spring_stiffness, model.spring_damping, strict=True):
-        b.add_spring(int(i), int(j), stiffness=ks, damping=kd, rest_length=r)
-    for g in model.gravity:
-        b.add_gravity(g)
-    for k in model.drag_coefficient:
-        b.add_drag(k)
-    return b.finalize()
+def _env_defaults():
+    """The envs' default scene and shared arguments (those of ChainReach-v0)."""
+    from particle_gym.envs import ChainSceneParams, EnvParams, chain_scene
+
+    params = ChainSceneParams()
+    return params, chain_scene(params), EnvParams()
 
 
 def env_default(duration: float = 1.0, seed: int = 0, walls: bool = True) -> Scene:
-    from particle_gym.envs.batch import ChainReachParams, ReachBatch
-
-    params = ChainReachParams()
-    batch = ReachBatch(1, params)
-    model = batch.model if walls else _without_walls(batch.model)
+    params, scene, env = _env_defaults()
+    model = scene.model if walls else scene.model._replace(walls=None)
     x0 = model.initial_position.copy()  # straight, centred, at mid-height of the box
     n, d = x0.shape
     rng = np.random.default_rng(seed)
-    actions = int(round(duration / params.ctrl_dt))
-    controls = params.max_force * rng.uniform(-1.0, 1.0, (actions, n, d))
-    title = f"the envs' default chain (ChainReachParams()) with random actions, {duration:g} s"
+    actions = int(round(duration / env.ctrl_dt))
+    controls = env.max_force * rng.uniform(-1.0, 1.0, (actions, n, d))
+    title = f"the envs' default chain (ChainReach-v0's defaults), random actions, {duration:g} s"
     if not walls:
         title = f"env_default without its walls (the smooth dynamics), {duration:g} s"
     return Scene("env_default" if walls else "env_free", title, model, x0, np.zeros((n, d)),
-                 controls, params.ctrl_dt,
-                 size=float(max(params.box_size)))
+                 controls, env.ctrl_dt, size=float(max(params.box_size)))
 
 
 DRAG_FORCE = (0.4, 0.3)  # N on the last particle of ``drag_floor``
 
 
 def drag_floor(duration: float = 1.0) -> Scene:
-    from particle_gym.envs.batch import ChainReachParams, ReachBatch
-
-    params = ChainReachParams()
-    model = ReachBatch(1, params).model
+    params, scene, env = _env_defaults()
+    model = scene.model
     x0 = model.initial_position.copy()
     x0[:, 1] = 0.0  # on the floor (the box is [-w/2, w/2] x [0, h])
     n, d = x0.shape
-    actions = int(round(duration / params.ctrl_dt))
+    actions = int(round(duration / env.ctrl_dt))
     controls = np.zeros((actions, n, d))
     controls[:, -1, :2] = DRAG_FORCE
     title = (f"the envs' default chain lying on the floor, its last particle pulled by "
              f"{DRAG_FORCE} N: sliding contact, {duration:g} s")
-    return Scene("drag_floor", title, model, x0, np.zeros((n, d)), controls, params.ctrl_dt,
+    return Scene("drag_floor", title, model, x0, np.zeros((n, d)), controls, env.ctrl_dt,
                  size=float(max(params.box_size)))
 
 
@@ -229,8 +216,8 @@ def all_scenes(quick: bool = False) -> list[Scene]:
     for s in scenes:
         s.substeps = sqrt2_grid(1, 4096 if s.name == "swing_stiff" else 2048)
         if s.name.startswith("env_") or s.name == "drag_floor":
-            from particle_gym.envs.batch import ChainParams
+            from particle_gym.envs import EnvParams
 
             # the envs' current default substeps too, for comparison
-            s.substeps = sorted(set(s.substeps) | {ChainParams().substeps})
+            s.substeps = sorted(set(s.substeps) | {EnvParams().substeps})
     return scenes

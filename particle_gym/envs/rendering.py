@@ -10,10 +10,9 @@ The picture (one frame per env of a :class:`~particle_gym.envs.batch.ChainBatch`
 * the springs (``model.spring_ij``) as lines between the particles they join;
 * the particles as discs (the tail, particle n - 1, in its own colour: it is the one the reach
   task scores);
-* the task marker: for a :class:`~particle_gym.envs.batch.ReachBatch`, the target as a filled
-  disc inside a circle of radius ``success_radius``; for a
-  :class:`~particle_gym.envs.batch.BounceBatch`, a dashed horizontal line at ``target_height``
-  and a cross at the chain's centre of mass (the point that must reach it).
+* the task's markers, drawn by its ``draw(canvas, env)`` through a :class:`Canvas` (ChainReach:
+  the target as a filled disc inside a circle of radius ``success_radius``; ChainBounce: a dashed
+  horizontal line at ``target_height`` and a cross at the chain's centre of mass).
 
 Geometry. World x maps to the right and world y *up* (the floor is at the bottom of the frame).
 The scale is ``s = (FRAME_SIZE - 2 MARGIN) / max(w, h)`` px/m for a box of width w and height h,
@@ -31,8 +30,8 @@ import os
 import numpy as np
 from gymnasium.error import DependencyNotInstalled
 
-from particle_gym.envs.batch import RENDER_MODES, BounceBatch, ChainBatch, ReachBatch
-from particle_gym.physics.validation import check_int
+from particle_gym.envs.batch import RENDER_MODES, Batch
+from particle_gym.envs.params import integer
 
 FRAME_SIZE = 480
 """Pixels along the box's longer side, margins included."""
@@ -52,8 +51,8 @@ TARGET_COLOUR = (40, 170, 70)
 COM_COLOUR = (120, 60, 160)
 
 
-class ChainRenderer:
-    """Draw the envs of a :class:`~particle_gym.envs.batch.ChainBatch`.
+class Renderer:
+    """Draw the envs of a :class:`~particle_gym.envs.batch.Batch`.
 
     Args:
         batch: the batch to draw; it is read (never changed) on every ``render`` call.
@@ -76,7 +75,7 @@ class ChainRenderer:
     builds a new one (and, for ``"human"``, opens a window in the new process).
     """
 
-    def __init__(self, batch: ChainBatch, render_mode: str, fps: float):
+    def __init__(self, batch: Batch, render_mode: str, fps: float):
         if render_mode not in RENDER_MODES:
             raise ValueError(
                 f"render_mode must be one of {list(RENDER_MODES)}, got {render_mode!r}")
@@ -97,8 +96,8 @@ class ChainRenderer:
         self.render_mode = render_mode
         self.fps = fps
 
-        self.lower = np.asarray(batch.box_lower, dtype=np.float64)[:2]
-        self.upper = np.asarray(batch.box_upper, dtype=np.float64)[:2]
+        self.lower = np.asarray(batch.scene.lower, dtype=np.float64)[:2]
+        self.upper = np.asarray(batch.scene.upper, dtype=np.float64)[:2]
         size = self.upper - self.lower
         self.scale = (FRAME_SIZE - 2 * MARGIN) / float(size.max())
         box_px = np.maximum(np.rint(size * self.scale).astype(int), 1)
@@ -106,8 +105,8 @@ class ChainRenderer:
         width, height = int(box_px[0]) + 2 * MARGIN, int(box_px[1]) + 2 * MARGIN
         self.frame_shape = (height, width, 3)
         # discs 0.6 rest lengths across, so a relaxed spring shows between them, within 3..12 px
-        rest = float(batch.params.rest_length)
-        self.particle_radius = int(np.clip(round(0.3 * rest * self.scale), 3, 12))
+        size = float(batch.scene.particle_size)
+        self.particle_radius = int(np.clip(round(0.3 * size * self.scale), 3, 12))
         self.spring_width = max(2, self.particle_radius // 3)
 
         self._surface = pygame.Surface((width, height))
@@ -116,7 +115,7 @@ class ChainRenderer:
         if render_mode == "human":
             pygame.display.init()
             self._window = pygame.display.set_mode((width, height))
-            pygame.display.set_caption(f"particle_gym: {type(batch).__name__}")
+            pygame.display.set_caption(f"particle_gym: {type(batch.task).__name__}")
             self._clock = pygame.time.Clock()
 
     def __reduce__(self):
@@ -145,7 +144,7 @@ class ChainRenderer:
             ``"rgb_array"``: the frame, a new (H, W, 3) uint8 array. ``"human"``: None (the frame
             is shown in the window, after waiting to keep ``fps``).
         """
-        check_int("env_index", env_index, 0, self.batch.num_envs - 1)
+        integer("env_index", env_index, 0, self.batch.num_envs - 1)
         if self._surface is None:
             raise RuntimeError("render() was called on a closed ChainRenderer")
         self._draw(self._surface, int(env_index))
@@ -168,14 +167,11 @@ class ChainRenderer:
         t = WALL_WIDTH
         pygame.draw.rect(surface, WALL_COLOUR, (MARGIN - t, MARGIN - t, bw + 2 * t, bh + 2 * t), t)
 
-        if isinstance(batch, ReachBatch):
-            self._draw_target(surface, batch.target[env_index], batch.params.success_radius)
-        elif isinstance(batch, BounceBatch):
-            self._draw_height_line(surface, batch.params.target_height)
-
         x = batch.system.x[env_index]
+        canvas = Canvas(self, surface, x)
+        batch.task.draw(canvas, env_index)  # markers under the chain; overlays are deferred
         px = np.rint(self.to_pixels(x)).astype(int)
-        for i, j in batch.model.spring_ij:
+        for i, j in batch.scene.model.spring_ij:
             pygame.draw.line(surface, SPRING_COLOUR, tuple(px[i]), tuple(px[j]), self.spring_width)
         n = len(x)
         # painter's order: farther (smaller z) first; in 2-D the index order
@@ -186,33 +182,24 @@ class ChainRenderer:
             c, w = int(px[i, 0]), int(px[i, 1])
             pygame.gfxdraw.filled_circle(surface, c, w, r, colour)
             pygame.gfxdraw.aacircle(surface, c, w, r, colour)
+        for overlay in canvas.overlays:
+            overlay()
 
-        if isinstance(batch, BounceBatch):
-            com, _ = batch.com()
-            c, w = (int(v) for v in np.rint(self.to_pixels(com[env_index])))
-            arm = max(4, r // 2)
-            pygame.draw.line(surface, COM_COLOUR, (c - arm, w), (c + arm, w), 2)
-            pygame.draw.line(surface, COM_COLOUR, (c, w - arm), (c, w + arm), 2)
-
-    def _draw_target(self, surface, target: np.ndarray, success_radius: float) -> None:
-        """A filled disc at the target and a circle of the success radius around it."""
-        gfx = self._pygame.gfxdraw
-        c, w = (int(v) for v in np.rint(self.to_pixels(target)))
-        ring = int(round(success_radius * self.scale))
-        if ring > 0:
-            gfx.aacircle(surface, c, w, ring, TARGET_COLOUR)
-        dot = max(3, self.particle_radius // 2)
-        gfx.filled_circle(surface, c, w, dot, TARGET_COLOUR)
-        gfx.aacircle(surface, c, w, dot, TARGET_COLOUR)
-
-    def _draw_height_line(self, surface, height: float) -> None:
-        """A dashed horizontal line across the box at world height ``height`` (m)."""
-        row = int(round(float(self.to_pixels(np.array([self.lower[0], height]))[1])))
-        left, right = MARGIN, MARGIN + int(self._box_px[0])
-        dash, gap = 12, 6
-        for start in range(left, right, dash + gap):
-            self._pygame.draw.line(surface, TARGET_COLOUR, (start, row),
-                                   (min(start + dash, right) - 1, row), 3)
+    def render_tiled(self, max_envs: int = 16) -> None:
+        """``"human"`` for a vector env: the first ``max_envs`` envs tiled in one window."""
+        pygame = self._pygame
+        count = min(self.batch.num_envs, max_envs)
+        cols = int(np.ceil(np.sqrt(count)))
+        rows = -(-count // cols)
+        h, w, _ = self.frame_shape
+        if self._window is None or self._window.get_size() != (cols * w, rows * h):
+            self._window = pygame.display.set_mode((cols * w, rows * h))
+        for k in range(count):
+            self._draw(self._surface, k)
+            self._window.blit(self._surface, ((k % cols) * w, (k // cols) * h))
+        pygame.event.pump()
+        self._clock.tick(self.fps)
+        pygame.display.flip()
 
     def close(self) -> None:
         """Close the window (``"human"``) and drop the surfaces; ``render`` then raises."""
@@ -222,7 +209,55 @@ class ChainRenderer:
         self._surface = None
 
 
+class Canvas:
+    """What a task draws its markers with (``Task.draw(canvas, env)``): world coordinates (m),
+    the renderer's scale and colours. ``positions`` is the env's (n, d) particle positions.
+    Markers are painted under the chain, overlays (``cross``) over it."""
+
+    def __init__(self, renderer: Renderer, surface, positions: np.ndarray):
+        self._renderer = renderer
+        self._surface = surface
+        self.positions = positions
+        self.overlays: list = []
+
+    def _pixel(self, point) -> tuple[int, int]:
+        c, w = (int(v) for v in np.rint(self._renderer.to_pixels(np.asarray(point))))
+        return c, w
+
+    def target(self, center, radius: float, colour=TARGET_COLOUR) -> None:
+        """A filled disc at ``center`` (m) inside a circle of ``radius`` (m)."""
+        gfx = self._renderer._pygame.gfxdraw
+        c, w = self._pixel(center)
+        ring = int(round(radius * self._renderer.scale))
+        if ring > 0:
+            gfx.aacircle(self._surface, c, w, ring, colour)
+        dot = max(3, self._renderer.particle_radius // 2)
+        gfx.filled_circle(self._surface, c, w, dot, colour)
+        gfx.aacircle(self._surface, c, w, dot, colour)
+
+    def height_line(self, height: float, colour=TARGET_COLOUR) -> None:
+        """A dashed horizontal line across the box at world height ``height`` (m)."""
+        r = self._renderer
+        row = int(round(float(r.to_pixels(np.array([r.lower[0], height]))[1])))
+        left, right = MARGIN, MARGIN + int(r._box_px[0])
+        dash, gap = 12, 6
+        for start in range(left, right, dash + gap):
+            r._pygame.draw.line(self._surface, colour, (start, row),
+                                (min(start + dash, right) - 1, row), 3)
+
+    def cross(self, point, colour=COM_COLOUR) -> None:
+        """A cross at ``point`` (m), drawn over the chain."""
+        def draw():
+            c, w = self._pixel(point)
+            arm = max(4, self._renderer.particle_radius // 2)
+            line = self._renderer._pygame.draw.line
+            line(self._surface, colour, (c - arm, w), (c + arm, w), 2)
+            line(self._surface, colour, (c, w - arm), (c, w + arm), 2)
+        self.overlays.append(draw)
+
+
 __all__ = [
     "BACKGROUND_COLOUR", "COM_COLOUR", "FRAME_SIZE", "MARGIN", "OUTSIDE_COLOUR", "PARTICLE_COLOUR",
-    "SPRING_COLOUR", "TAIL_COLOUR", "TARGET_COLOUR", "WALL_COLOUR", "WALL_WIDTH", "ChainRenderer",
+    "SPRING_COLOUR", "TAIL_COLOUR", "TARGET_COLOUR", "WALL_COLOUR", "WALL_WIDTH", "Canvas",
+    "Renderer",
 ]

@@ -1,16 +1,211 @@
-"""Integrator names, their kernel codes and the facts about each that callers need.
+"""The integrators, one function each, and the table of what each costs and where it is stable.
 
-The stepping itself is in ``kernels._advance_lanes`` (the explicit methods, one branch each) and
-``kernels.implicit_euler_substep``, each written from its textbook definition on the phase-space
-vector y = [x, v] (see the comments there).
+Each explicit method advances a block of W systems (``lanes``: x, v, ctrl (n, d, W) and t (W,),
+see ``lanes.py``) by one substep of ``h`` seconds in place, written from its textbook definition
+on the phase-space vector y = [x, v] with dy/dt = [v, a(x, v, t)] (``forces.accelerations``).
+``scratch`` is the block's named workspace. Implicit Euler (``implicit.py``) solves one system
+per block.
+
+:data:`INTEGRATORS` maps each name to an :class:`IntegratorInfo`: its order, force evaluations
+per substep, stability limit and one-step amplification matrix on the linear test equation; the
+automatic substep rule (``substeps.py``) and the accuracy report read them from there.
+:func:`substep` picks a method's function when the caller is compiled (the method's code is a
+compile-time constant), so only the methods in use are ever compiled.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
-from particle_gym.physics import kernels
+import numpy as np
+from numba import literally, types
+from numba.extending import overload
+
+from particle_gym.physics.forces import accelerations
+from particle_gym.physics.implicit import implicit_euler
+from particle_gym.physics.jit import LANE_FLAGS, kernel
+
+# --- the methods ----------------------------------------------------------------------------
+
+
+@kernel(**LANE_FLAGS)
+def euler(model, lanes, h, scratch, width, dim):
+    """Explicit Euler: y <- y + h f(y)."""
+    size = lanes.x.size
+    xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
+    accelerations(model, lanes.x, lanes.v, lanes.t, lanes.ctrl, scratch.f, scratch.a,
+                  scratch.tmp, width, dim)
+    for j in range(size):
+        xf[j] += h * vf[j]
+        vf[j] += h * af[j]
+
+
+@kernel(**LANE_FLAGS)
+def semi_implicit_euler(model, lanes, h, scratch, width, dim):
+    """Semi-implicit (symplectic) Euler: v <- v + h a(x, v); x <- x + h v (the new v)."""
+    size = lanes.x.size
+    xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
+    accelerations(model, lanes.x, lanes.v, lanes.t, lanes.ctrl, scratch.f, scratch.a,
+                  scratch.tmp, width, dim)
+    for j in range(size):
+        vf[j] += h * af[j]
+        xf[j] += h * vf[j]
+
+
+@kernel(**LANE_FLAGS)
+def midpoint(model, lanes, h, scratch, width, dim):
+    """Explicit midpoint: y <- y + h f(y + (h/2) f(y))."""
+    size = lanes.x.size
+    xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
+    xtf, vtf = scratch.xt.reshape(size), scratch.vt.reshape(size)
+    accelerations(model, lanes.x, lanes.v, lanes.t, lanes.ctrl, scratch.f, scratch.a,
+                  scratch.tmp, width, dim)
+    for j in range(size):
+        xtf[j] = xf[j] + 0.5 * h * vf[j]
+        vtf[j] = vf[j] + 0.5 * h * af[j]
+    for lane in range(width):
+        scratch.t_stage[lane] = lanes.t[lane] + 0.5 * h
+    accelerations(model, scratch.xt, scratch.vt, scratch.t_stage, lanes.ctrl, scratch.f,
+                  scratch.a, scratch.tmp, width, dim)
+    for j in range(size):
+        xf[j] += h * vtf[j]
+        vf[j] += h * af[j]
+
+
+@kernel(**LANE_FLAGS)
+def rk4(model, lanes, h, scratch, width, dim):
+    """Classical Runge-Kutta:
+    k1 = f(y), k2 = f(y + h/2 k1), k3 = f(y + h/2 k2), k4 = f(y + h k3),
+    y <- y + h/6 (k1 + 2 k2 + 2 k3 + k4); the position rates are the stage velocities."""
+    size = lanes.x.size
+    xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
+    x0, v0 = scratch.x0.reshape(size), scratch.v0.reshape(size)
+    xtf, vtf = scratch.xt.reshape(size), scratch.vt.reshape(size)
+    acc_x, acc_v = scratch.acc_x.reshape(size), scratch.acc_v.reshape(size)
+    t, t_stage = lanes.t, scratch.t_stage
+    for j in range(size):
+        x0[j] = xf[j]
+        v0[j] = vf[j]
+    accelerations(model, lanes.x, lanes.v, t, lanes.ctrl, scratch.f, scratch.a, scratch.tmp,
+                  width, dim)
+    for j in range(size):
+        acc_x[j] = v0[j]
+        acc_v[j] = af[j]
+        xtf[j] = x0[j] + 0.5 * h * v0[j]
+        vtf[j] = v0[j] + 0.5 * h * af[j]
+    for lane in range(width):
+        t_stage[lane] = t[lane] + 0.5 * h
+    accelerations(model, scratch.xt, scratch.vt, t_stage, lanes.ctrl, scratch.f, scratch.a,
+                  scratch.tmp, width, dim)
+    for j in range(size):
+        acc_x[j] += 2.0 * vtf[j]
+        acc_v[j] += 2.0 * af[j]
+        xtf[j] = x0[j] + 0.5 * h * vtf[j]
+        vtf[j] = v0[j] + 0.5 * h * af[j]
+    accelerations(model, scratch.xt, scratch.vt, t_stage, lanes.ctrl, scratch.f, scratch.a,
+                  scratch.tmp, width, dim)
+    for j in range(size):
+        acc_x[j] += 2.0 * vtf[j]
+        acc_v[j] += 2.0 * af[j]
+        xtf[j] = x0[j] + h * vtf[j]
+        vtf[j] = v0[j] + h * af[j]
+    for lane in range(width):
+        t_stage[lane] = t[lane] + h
+    accelerations(model, scratch.xt, scratch.vt, t_stage, lanes.ctrl, scratch.f, scratch.a,
+                  scratch.tmp, width, dim)
+    for j in range(size):
+        xf[j] = x0[j] + (h / 6.0) * (acc_x[j] + vtf[j])
+        vf[j] = v0[j] + (h / 6.0) * (acc_v[j] + af[j])
+
+
+@kernel(**LANE_FLAGS)
+def verlet_begin(model, lanes, scratch, width, dim):
+    """Velocity Verlet's first force evaluation of a call, a = a(x, v, t) into ``scratch.a``;
+    later substeps reuse the last one."""
+    accelerations(model, lanes.x, lanes.v, lanes.t, lanes.ctrl, scratch.f, scratch.a,
+                  scratch.tmp, width, dim)
+
+
+@kernel(**LANE_FLAGS)
+def verlet(model, lanes, h, scratch, width, dim):
+    """Velocity Verlet: x <- x + h v + h^2/2 a;  v_half = v + h/2 a;
+    a' = a(x, v_pred, t + h) with v_pred = v_half + h/2 a = v + h a;  v <- v_half + h/2 a';
+    a' is kept in ``scratch.a`` as the next substep's a.
+
+    Position-only forces never read v_pred: the method is then exactly velocity Verlet
+    (symplectic, order 2). Velocity-dependent forces (spring damping, drag) see the
+    Euler-predicted end velocity v_pred, off the true v(t + h) by O(h^2), so the order stays 2
+    (at v_half, off by O(h), it would fall to 1); this is the lambda = 1 member of Groot &
+    Warren's (1997) modified velocity Verlet. Cost: on pure damping (a = -c v) the real-axis
+    stability limit is h c <= 1 (2 at v_half).
+    """
+    size = lanes.x.size
+    xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
+    vtf, a2f = scratch.vt.reshape(size), scratch.a2.reshape(size)
+    for j in range(size):
+        xf[j] += h * vf[j] + 0.5 * h * h * af[j]
+        vf[j] += 0.5 * h * af[j]
+        vtf[j] = vf[j] + 0.5 * h * af[j]
+    for lane in range(width):
+        scratch.t_stage[lane] = lanes.t[lane] + h
+    accelerations(model, lanes.x, scratch.vt, scratch.t_stage, lanes.ctrl, scratch.f,
+                  scratch.a2, scratch.tmp, width, dim)
+    for j in range(size):
+        vf[j] += 0.5 * h * a2f[j]
+        af[j] = a2f[j]
+
+
+# --- amplification on the linear test equation x'' = -k x - c x' ------------------------------
+
+
+def _exponential_sum(order: int):
+    """One-step map of an explicit Runge-Kutta method of ``order`` <= 4 stages on a linear
+    system: the truncated exponential sum_p (h J)^p / p!, J = [[0, 1], [-k, -c]]."""
+    def amplification(h, k, c):
+        hj = _h_jacobian(h, k, c)
+        out = term = np.broadcast_to(np.eye(2), hj.shape)
+        for p in range(1, order + 1):
+            term = term @ hj / p
+            out = out + term
+        return out
+    return amplification
+
+
+def _h_jacobian(h, k, c):
+    zero = np.zeros_like(k)
+    return np.stack([np.stack([zero, h * np.ones_like(k)], axis=-1),
+                     np.stack([-h * k, -h * c], axis=-1)], axis=-2)
+
+
+def _semi_implicit_euler_amplification(h, k, c):
+    # v' = v + h (-k x - c v), x' = x + h v'
+    one = np.ones_like(k)
+    return np.stack([np.stack([one - h * h * k, h * (one - h * c)], axis=-1),
+                     np.stack([-h * k, one - h * c], axis=-1)], axis=-2)
+
+
+def _verlet_amplification(h, k, c):
+    # state (x, v, a): x' = x + h v + h^2/2 a, v_half = v + h/2 a, a' = -k x' - c (v + h a),
+    # v' = v_half + h/2 a'; columns are the images of unit x, v, a
+    one, zero = np.ones_like(k), np.zeros_like(k)
+    cols = []
+    for x, v, a in ((one, zero, zero), (zero, one, zero), (zero, zero, one)):
+        x1 = x + h * v + 0.5 * h * h * a
+        a1 = -k * x1 - c * (v + h * a)
+        v1 = v + 0.5 * h * a + 0.5 * h * a1
+        cols.append(np.stack([x1, v1, a1], axis=-1))
+    return np.stack(cols, axis=-1)
+
+
+def _implicit_euler_amplification(h, k, c):
+    # on a linear system the linearisation is exact: backward Euler (I - h J)^-1
+    hj = _h_jacobian(h, k, c)
+    return np.linalg.inv(np.broadcast_to(np.eye(2), hj.shape) - hj)
+
+
+# --- the table ---------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -18,28 +213,74 @@ class IntegratorInfo:
     """What an integrator costs and where it is stable.
 
     Attributes:
-        code: the kernel's integer code.
+        code: the compile-time code the kernels dispatch on (its index in INTEGRATORS).
         order: global order of accuracy on smooth problems.
-        evals_per_substep: force evaluations per substep (Verlet adds one per call).
+        evals_per_substep: force evaluations per substep.
+        evals_per_call: extra force evaluations per ``step`` call (Verlet's first one).
         stability_limit: largest stable h*omega on an undamped linear spring (inf: none needed,
             0: unstable for every h on an undamped spring).
+        lanes: True if it steps W systems at once (SIMD lanes), False for one system per block.
+        amplification: ``(h, k, c) -> (..., m, m)`` one-step map on x'' = -k x - c x', as the
+            kernel codes it (m = 2 for the state (x, v), 3 for Verlet's (x, v, a)); k, c
+            broadcast to a common shape.
+        substep: the compiled function (model, lanes, h, scratch, width, dim).
     """
 
     code: int
     order: int
     evals_per_substep: int
+    evals_per_call: int
     stability_limit: float
+    lanes: bool
+    amplification: Callable
+    substep: object
 
 
 INTEGRATORS: dict[str, IntegratorInfo] = {
     # explicit Euler and midpoint amplify an undamped oscillation at every h > 0
-    "euler": IntegratorInfo(kernels.EULER, 1, 1, 0.0),
-    "semi_implicit_euler": IntegratorInfo(kernels.SEMI_IMPLICIT_EULER, 1, 1, 2.0),
-    "midpoint": IntegratorInfo(kernels.MIDPOINT, 2, 2, 0.0),
-    "rk4": IntegratorInfo(kernels.RK4, 4, 4, 2.0 * math.sqrt(2.0)),
-    # order 2 also with velocity-dependent forces: they are evaluated at v + h a (kernels.py)
-    "verlet": IntegratorInfo(kernels.VERLET, 2, 1, 2.0),
+    "euler": IntegratorInfo(0, 1, 1, 0, 0.0, True, _exponential_sum(1), euler),
+    "semi_implicit_euler": IntegratorInfo(1, 1, 1, 0, 2.0, True,
+                                          _semi_implicit_euler_amplification,
+                                          semi_implicit_euler),
+    "midpoint": IntegratorInfo(2, 2, 2, 0, 0.0, True, _exponential_sum(2), midpoint),
+    "rk4": IntegratorInfo(3, 4, 4, 0, 2.0 * math.sqrt(2.0), True, _exponential_sum(4), rk4),
+    # order 2 also with velocity-dependent forces: they are evaluated at v + h a (see verlet)
+    "verlet": IntegratorInfo(4, 2, 1, 1, 2.0, True, _verlet_amplification, verlet),
     # linearised backward Euler: one force evaluation plus one Jacobian assembly and one
     # symmetric positive definite solve per substep; stable at every h (A-stable, L-stable)
-    "implicit_euler": IntegratorInfo(kernels.IMPLICIT_EULER, 1, 1, math.inf),
+    "implicit_euler": IntegratorInfo(5, 1, 1, 0, math.inf, False,
+                                     _implicit_euler_amplification, implicit_euler),
 }
+assert [info.code for info in INTEGRATORS.values()] == list(range(len(INTEGRATORS)))
+_BY_CODE = [info.substep for info in INTEGRATORS.values()]
+VERLET = INTEGRATORS["verlet"].code
+
+
+def substep(method, model, lanes, h, scratch, width, dim):
+    """One substep of integrator ``method`` (a compile-time constant code); compiled code only."""
+    raise TypeError("substep is called from compiled code only")
+
+
+@overload(substep, jit_options=LANE_FLAGS, inline="always", prefer_literal=True)
+def _substep(method, model, lanes, h, scratch, width, dim):
+    if not isinstance(method, types.IntegerLiteral):
+        return lambda method, model, lanes, h, scratch, width, dim: literally(method)
+    fn = _BY_CODE[method.literal_value]
+    return lambda method, model, lanes, h, scratch, width, dim: fn(
+        model, lanes, h, scratch, width, dim)
+
+
+def begin(method, model, lanes, scratch, width, dim):
+    """What ``method`` does once per call before its substeps (Verlet: its first force
+    evaluation; the others: nothing); compiled code only."""
+    raise TypeError("begin is called from compiled code only")
+
+
+@overload(begin, jit_options=LANE_FLAGS, inline="always", prefer_literal=True)
+def _begin(method, model, lanes, scratch, width, dim):
+    if not isinstance(method, types.IntegerLiteral):
+        return lambda method, model, lanes, scratch, width, dim: literally(method)
+    if method.literal_value == VERLET:
+        return lambda method, model, lanes, scratch, width, dim: verlet_begin(
+            model, lanes, scratch, width, dim)
+    return lambda method, model, lanes, scratch, width, dim: None

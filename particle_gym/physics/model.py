@@ -5,16 +5,18 @@ holds masses, springs, walls and force parameters and is never mutated by a step
 state (positions, velocities, time) lives in :class:`particle_gym.physics.system.ParticleSystem`
 with a leading batch axis.
 
-Each force in Witkin's handout is a *force object* that points at the particles it acts on and
-adds its contribution into the force accumulator. Here every kind of force object is a row of a
-small array: a scene with no drag has ``drag_coefficient.shape == (0,)`` and the compiled force
-loop over drag objects runs zero times. What a scene does not need is never computed, and that is
-decided here, once, not by tests in the inner loop.
+The model is a tuple of named bundles, one per kind of object: ``model.particles.mass``,
+``model.springs.stiffness``, ``model.walls.normal``. The compiled kernels take the whole model
+and read the bundles by name. Each force in Witkin's handout is a *force object* that points at
+the particles it acts on and adds its contribution into the force accumulator; here every kind of
+force object is a bundle of arrays with one row per object. A kind the scene does not have is
+``None``, and the kernels are compiled without its loop: what a scene does not need is never
+computed (or compiled), and that is decided here, once, not by tests in the inner loop.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -27,96 +29,195 @@ from particle_gym.physics.validation import (
 )
 
 
-@dataclass(frozen=True, eq=False)
-class Model:
-    """Static description of a particle system; no step mutates it.
-
-    ``n`` is the number of particles and ``d`` the spatial dimension (2 or 3). All units SI.
+class Particles(NamedTuple):
+    """The n particles.
 
     Attributes:
-        dim: d, spatial dimension.
-        particle_mass: (n,) kg.
-        particle_inv_mass: (n,) 1/kg.
-        initial_position: (n, d) m, positions given to the builder.
-        initial_velocity: (n, d) m/s.
-        gravity: (n_gravity, d) m/s^2; each row is a field f_i = m_i G on every particle.
-        drag_coefficient: (n_drag,) N s/m; each entry is a field f_i = -k_drag v_i.
-        spring_ij: (n_springs, 2) int64 endpoint particle indices.
-        spring_rest_length: (n_springs,) m.
-        spring_stiffness: (n_springs,) N/m.
-        spring_damping: (n_springs,) N s/m.
-        attractor_center: (n_attractors, d) m.
-        attractor_strength: (n_attractors,) m^3/s^2;
-            f_i = -s m_i (x_i - c) / (|x_i - c|^2 + e^2)^1.5, s > 0 attracts, s < 0 repels.
-        attractor_softening: (n_attractors,) m, e above (keeps the field finite at the centre).
-        wind_base: (n_winds, d) N, constant part of a uniform time-dependent force.
-        wind_amplitude: (n_winds, d) N; f_i = base + amplitude sin(omega t + phase).
-        wind_angular_frequency: (n_winds,) rad/s.
-        wind_phase: (n_winds,) rad.
-        wall_point: (n_walls, d) m, a point P on each wall plane.
-        wall_normal: (n_walls, d) unit normal N pointing into the allowed half-space.
-        wall_restitution: (n_walls,) k_r in [0, 1].
+        mass: (n,) kg.
+        inv_mass: (n,) 1/kg.
+        position: (n, d) m, the positions given to the builder (a starting configuration).
+        velocity: (n, d) m/s, likewise.
+    """
+
+    mass: np.ndarray
+    inv_mass: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+
+
+class Gravity(NamedTuple):
+    """Uniform fields f_i = m_i G on every particle.
+
+    Attributes:
+        acceleration: (n_gravity, d) m/s^2, one row G per field.
+    """
+
+    acceleration: np.ndarray
+
+
+class Drag(NamedTuple):
+    """Viscous drag fields f_i = -k_drag v_i on every particle.
+
+    Attributes:
+        coefficient: (n_drag,) N s/m.
+    """
+
+    coefficient: np.ndarray
+
+
+class Springs(NamedTuple):
+    """Damped springs (handout, "Damped spring").
+
+    Attributes:
+        ij: (n_springs, 2) int64 endpoint particle indices.
+        rest_length: (n_springs,) m.
+        stiffness: (n_springs,) N/m.
+        damping: (n_springs,) N s/m.
+    """
+
+    ij: np.ndarray
+    rest_length: np.ndarray
+    stiffness: np.ndarray
+    damping: np.ndarray
+
+
+class Attractors(NamedTuple):
+    """Point attractors (s > 0) or repellers (s < 0), position-dependent fields
+    f_i = -s m_i (x_i - c) / (|x_i - c|^2 + e^2)^1.5.
+
+    Attributes:
+        center: (n_attractors, d) m, c.
+        strength: (n_attractors,) m^3/s^2, s.
+        softening: (n_attractors,) m, e (keeps the field finite at the centre).
+    """
+
+    center: np.ndarray
+    strength: np.ndarray
+    softening: np.ndarray
+
+
+class Winds(NamedTuple):
+    """Uniform time-dependent forces f_i = base + amplitude sin(omega t + phase), the same on
+    every particle (not conservative: the envs count their work as a source of energy).
+
+    Attributes:
+        base: (n_winds, d) N.
+        amplitude: (n_winds, d) N.
+        angular_frequency: (n_winds,) rad/s, omega.
+        phase: (n_winds,) rad.
+    """
+
+    base: np.ndarray
+    amplitude: np.ndarray
+    angular_frequency: np.ndarray
+    phase: np.ndarray
+
+
+class Walls(NamedTuple):
+    """Point-plane walls (handout, "Bouncing off the walls").
+
+    Attributes:
+        point: (n_walls, d) m, a point P on each plane.
+        normal: (n_walls, d), unit normal N pointing into the allowed half-space.
+        restitution: (n_walls,) k_r in [0, 1].
         contact_epsilon: m, detection distance of the handout's ``(X - P) . N < eps`` test.
     """
 
-    dim: int
-    particle_mass: np.ndarray
-    particle_inv_mass: np.ndarray
-    initial_position: np.ndarray
-    initial_velocity: np.ndarray
-    gravity: np.ndarray
-    drag_coefficient: np.ndarray
-    spring_ij: np.ndarray
-    spring_rest_length: np.ndarray
-    spring_stiffness: np.ndarray
-    spring_damping: np.ndarray
-    attractor_center: np.ndarray
-    attractor_strength: np.ndarray
-    attractor_softening: np.ndarray
-    wind_base: np.ndarray
-    wind_amplitude: np.ndarray
-    wind_angular_frequency: np.ndarray
-    wind_phase: np.ndarray
-    wall_point: np.ndarray
-    wall_normal: np.ndarray
-    wall_restitution: np.ndarray
+    point: np.ndarray
+    normal: np.ndarray
+    restitution: np.ndarray
     contact_epsilon: float
 
-    def __post_init__(self):
-        for value in self.__dict__.values():
-            if isinstance(value, np.ndarray):
-                value.setflags(write=False)
 
-    def __setstate__(self, state):
-        # an unpickled model must stay read-only (and keep the kernels' compiled signature)
-        self.__dict__.update(state)
-        self.__post_init__()
+class Model(NamedTuple):
+    """Static description of a particle system; no step mutates it (its arrays are read-only).
+
+    ``n`` particles in d = 2 or 3 dimensions, SI units. A bundle is ``None`` when the scene has
+    no object of its kind (``particles`` always exists).
+    """
+
+    particles: Particles
+    gravity: Gravity | None
+    drag: Drag | None
+    springs: Springs | None
+    attractors: Attractors | None
+    winds: Winds | None
+    walls: Walls | None
+
+    @property
+    def dim(self) -> int:
+        return int(self.particles.position.shape[1])
 
     @property
     def num_particles(self) -> int:
-        return self.particle_mass.shape[0]
+        return int(self.particles.mass.shape[0])
 
     @property
     def num_springs(self) -> int:
-        return self.spring_ij.shape[0]
+        return 0 if self.springs is None else int(self.springs.ij.shape[0])
 
     @property
     def num_walls(self) -> int:
-        return self.wall_normal.shape[0]
+        return 0 if self.walls is None else int(self.walls.normal.shape[0])
 
-    @property
-    def kernel_arrays(self) -> tuple:
-        """The arrays the compiled kernels read, as one tuple (``kernels.accumulate_forces``)."""
-        return (
-            self.particle_mass, self.particle_inv_mass, self.gravity, self.drag_coefficient,
-            self.spring_ij, self.spring_rest_length, self.spring_stiffness, self.spring_damping,
-            self.attractor_center, self.attractor_strength, self.attractor_softening,
-            self.wind_base, self.wind_amplitude, self.wind_angular_frequency, self.wind_phase,
-        )
+    def __reduce__(self):
+        # an unpickled model is read-only too (and so keeps the kernels' compiled signature)
+        return _rebuild_model, (tuple(self),)
 
-    @property
-    def wall_arrays(self) -> tuple:
-        return (self.wall_point, self.wall_normal, self.wall_restitution, self.contact_epsilon)
+
+def _rebuild_model(bundles) -> Model:
+    return Model(*[None if b is None else type(b)(*[
+        _frozen(a) if isinstance(a, np.ndarray) else a for a in b]) for b in bundles])
+
+
+# The flat attribute names of the first version of the model (``model.spring_stiffness``), each
+# the field of a bundle; an absent bundle reads as empty arrays of the right shape.
+_FLAT_NAMES = {
+    "particle_mass": ("particles", "mass"), "particle_inv_mass": ("particles", "inv_mass"),
+    "initial_position": ("particles", "position"), "initial_velocity": ("particles", "velocity"),
+    "gravity_acceleration": ("gravity", "acceleration"),
+    "drag_coefficient": ("drag", "coefficient"), "spring_ij": ("springs", "ij"),
+    "spring_rest_length": ("springs", "rest_length"),
+    "spring_stiffness": ("springs", "stiffness"), "spring_damping": ("springs", "damping"),
+    "attractor_center": ("attractors", "center"),
+    "attractor_strength": ("attractors", "strength"),
+    "attractor_softening": ("attractors", "softening"), "wind_base": ("winds", "base"),
+    "wind_amplitude": ("winds", "amplitude"),
+    "wind_angular_frequency": ("winds", "angular_frequency"), "wind_phase": ("winds", "phase"),
+    "wall_point": ("walls", "point"), "wall_normal": ("walls", "normal"),
+    "wall_restitution": ("walls", "restitution"),
+}
+
+
+def _flat(bundle_name: str, field: str):
+    def get(model: Model) -> np.ndarray:
+        bundle = getattr(model, bundle_name)
+        if bundle is not None:
+            return getattr(bundle, field)
+        d = model.dim
+        shape = {"ij": (0, 2), "acceleration": (0, d), "center": (0, d), "base": (0, d),
+                 "amplitude": (0, d), "point": (0, d), "normal": (0, d)}.get(field, (0,))
+        return np.zeros(shape, dtype=np.int64 if field == "ij" else np.float64)
+
+    get.__doc__ = f"``model.{bundle_name}.{field}`` (empty if the model has no {bundle_name})"
+    return property(get)
+
+
+for _name, (_bundle_name, _field) in _FLAT_NAMES.items():
+    setattr(Model, _name, _flat(_bundle_name, _field))
+
+
+def _bundle(cls, *arrays):
+    """A bundle of read-only copies of ``arrays``; None when it holds no object."""
+    if arrays[0].shape[0] == 0:
+        return None
+    frozen = []
+    for a in arrays:
+        if isinstance(a, np.ndarray):
+            a = np.ascontiguousarray(a).copy()
+            a.setflags(write=False)
+        frozen.append(a)
+    return cls(*frozen)
 
 
 class ModelBuilder:
@@ -253,27 +354,29 @@ class ModelBuilder:
         def rows(items, width):
             return np.array(items, dtype=np.float64).reshape(len(items), width)
 
+        def column(items, k):
+            return np.array([item[k] for item in items], dtype=np.float64)
+
         return Model(
-            dim=d,
-            particle_mass=mass,
-            particle_inv_mass=1.0 / mass,
-            initial_position=np.array(self._x),
-            initial_velocity=np.array(self._v),
-            gravity=rows(self._gravity, d),
-            drag_coefficient=np.array(self._drag, dtype=np.float64),
-            spring_ij=np.array([s[:2] for s in sp], dtype=np.int64).reshape(len(sp), 2),
-            spring_rest_length=np.array([s[2] for s in sp], dtype=np.float64),
-            spring_stiffness=np.array([s[3] for s in sp], dtype=np.float64),
-            spring_damping=np.array([s[4] for s in sp], dtype=np.float64),
-            attractor_center=rows([a[0] for a in self._attractors], d),
-            attractor_strength=np.array([a[1] for a in self._attractors], dtype=np.float64),
-            attractor_softening=np.array([a[2] for a in self._attractors], dtype=np.float64),
-            wind_base=rows([w[0] for w in self._winds], d),
-            wind_amplitude=rows([w[1] for w in self._winds], d),
-            wind_angular_frequency=np.array([w[2] for w in self._winds], dtype=np.float64),
-            wind_phase=np.array([w[3] for w in self._winds], dtype=np.float64),
-            wall_point=rows([w[0] for w in self._walls], d),
-            wall_normal=rows([w[1] for w in self._walls], d),
-            wall_restitution=np.array([w[2] for w in self._walls], dtype=np.float64),
-            contact_epsilon=float(self.contact_epsilon),
+            particles=Particles(*[_frozen(a) for a in (
+                mass, 1.0 / mass, np.array(self._x), np.array(self._v))]),
+            gravity=_bundle(Gravity, rows(self._gravity, d)),
+            drag=_bundle(Drag, np.array(self._drag, dtype=np.float64)),
+            springs=_bundle(
+                Springs, np.array([s[:2] for s in sp], dtype=np.int64).reshape(len(sp), 2),
+                column(sp, 2), column(sp, 3), column(sp, 4)),
+            attractors=_bundle(Attractors, rows([a[0] for a in self._attractors], d),
+                               column(self._attractors, 1), column(self._attractors, 2)),
+            winds=_bundle(Winds, rows([w[0] for w in self._winds], d),
+                          rows([w[1] for w in self._winds], d), column(self._winds, 2),
+                          column(self._winds, 3)),
+            walls=_bundle(Walls, rows([w[0] for w in self._walls], d),
+                          rows([w[1] for w in self._walls], d), column(self._walls, 2),
+                          float(self.contact_epsilon)),
         )
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.ascontiguousarray(a, dtype=np.float64).copy()
+    a.setflags(write=False)
+    return a

@@ -91,7 +91,7 @@ class FrequencyBounds:
 
 def frequency_bounds(model: Model) -> FrequencyBounds:
     """Gershgorin bounds on the stiffest frequency and the damping rates of ``model``."""
-    m = model.particle_mass
+    m = model.particles.mass
     n = m.shape[0]
     stiff = np.zeros(n)
     damp = np.zeros(n)
@@ -103,8 +103,10 @@ def frequency_bounds(model: Model) -> FrequencyBounds:
         stiff[j] += ks * (1.0 / m[j] + cross)
         damp[i] += kd * (1.0 / m[i] + cross)
         damp[j] += kd * (1.0 / m[j] + cross)
-    stiff += float(np.sum(np.abs(model.attractor_strength) / model.attractor_softening ** 3))
-    k_drag = float(model.drag_coefficient.sum())
+    if model.attractors is not None:
+        a = model.attractors
+        stiff += float(np.sum(np.abs(a.strength) / a.softening ** 3))
+    k_drag = 0.0 if model.drag is None else float(model.drag.coefficient.sum())
     damp += k_drag / m
     return FrequencyBounds(omega_max=float(math.sqrt(stiff.max())),
                            damping_max=float(damp.max()),
@@ -117,42 +119,15 @@ def stiffest_frequency(model: Model) -> float:
 
 
 def amplification(integrator: str, h: float, k, c) -> np.ndarray:
-    """One-step maps of ``integrator`` on x'' = -k x - c x', as they are coded in the kernels.
+    """One-step map of ``integrator`` on x'' = -k x - c x', as the kernel codes it
+    (``IntegratorInfo.amplification``).
 
     ``k`` (1/s^2) and ``c`` (1/s) broadcast to a shape S; returns (*S, m, m) with m = 2 for the
     state (x, v), m = 3 for verlet, whose state carries the stored acceleration (x, v, a).
     """
     check_choice("integrator", integrator, INTEGRATORS)
     k, c = np.broadcast_arrays(np.asarray(k, dtype=float), np.asarray(c, dtype=float))
-    one, zero = np.ones_like(k), np.zeros_like(k)
-    if integrator == "verlet":
-        # x' = x + h v + h^2/2 a, v_half = v + h/2 a, a' = -k x' - c (v + h a),
-        # v' = v_half + h/2 a'; columns are the images of unit x, v, a
-        cols = []
-        for x, v, a in ((one, zero, zero), (zero, one, zero), (zero, zero, one)):
-            x1 = x + h * v + 0.5 * h * h * a
-            a1 = -k * x1 - c * (v + h * a)
-            v1 = v + 0.5 * h * a + 0.5 * h * a1
-            cols.append(np.stack([x1, v1, a1], axis=-1))
-        return np.stack(cols, axis=-1)
-    if integrator == "semi_implicit_euler":
-        # v' = v + h (-k x - c v), x' = x + h v'
-        return np.stack([np.stack([one - h * h * k, h * (one - h * c)], axis=-1),
-                         np.stack([-h * k, one - h * c], axis=-1)], axis=-2)
-    hj = np.stack([np.stack([zero, h * one], axis=-1),
-                   np.stack([-h * k, -h * c], axis=-1)], axis=-2)  # h J, J = [[0, 1], [-k, -c]]
-    eye = np.broadcast_to(np.eye(2), hj.shape)
-    if integrator == "implicit_euler":
-        # on a linear system the linearisation is exact: backward Euler (I - h J)^-1
-        return np.linalg.inv(eye - hj)
-    # explicit Runge-Kutta: the truncated exponential sum_p (h J)^p / p!
-    order = {"euler": 1, "midpoint": 2, "rk4": 4}[integrator]
-    out = eye.copy()
-    term = eye.copy()
-    for p in range(1, order + 1):
-        term = term @ hj / p
-        out = out + term
-    return out
+    return INTEGRATORS[integrator].amplification(h, k, c)
 
 
 def spectral_radius(integrator: str, h: float, k, c) -> np.ndarray:
@@ -185,7 +160,7 @@ def stable_step(integrator: str, bounds: FrequencyBounds) -> float:
     attractors), 0.0 when none is (euler and midpoint on undamped springs without drag).
     """
     check_choice("integrator", integrator, INTEGRATORS)
-    if integrator == "implicit_euler":
+    if INTEGRATORS[integrator].stability_limit == math.inf:
         return math.inf
     rate = bounds.omega_max + bounds.damping_max
     if rate == 0.0:

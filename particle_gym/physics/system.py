@@ -21,21 +21,23 @@ import math
 
 import numpy as np
 
-from particle_gym.physics import kernels
+from particle_gym.physics import lanes
 from particle_gym.physics.integrators import INTEGRATORS
+from particle_gym.physics.jit import bind
 from particle_gym.physics.model import Model
+from particle_gym.physics.threads import BlockThreads, available_cores
 from particle_gym.physics.validation import check_choice, check_int, check_positive
 
 # Batches at least this large are stepped with threads over the batch axis, if they make two
-# blocks or more (the threads share out blocks of kernels.lane_width systems). Threads pay from
-# 8 one-lane blocks on an idle machine (benchmarks/bench_core.py, docs/benchmarks.md section 2),
-# but stall for milliseconds when another process holds a core; 64 keeps small batches serial.
+# blocks or more (the threads share out blocks of lanes.lane_width systems): threads pay from
+# about 8 one-lane blocks on an idle machine but stall when another process holds a core
+# (docs/benchmarks.md, section 2), so small batches stay serial.
 PARALLEL_MIN_ENVS = 64
 
 
-def use_threads(num_envs: int, method: int) -> bool:
+def use_threads(num_envs: int, integrator: str) -> bool:
     """``parallel="auto"``: threads for num_envs >= PARALLEL_MIN_ENVS in two blocks or more."""
-    blocks = -(-num_envs // kernels.lane_width(num_envs, method))
+    blocks = -(-num_envs // lanes.lane_width(num_envs, integrator))
     return num_envs >= PARALLEL_MIN_ENVS and blocks >= 2
 
 
@@ -55,14 +57,11 @@ class ParticleSystem:
                  parallel: bool | str = "auto", speed_limit: float = math.inf):
         self.model = model
         self.num_envs = check_int("num_envs", num_envs, 1)
-        check_choice("integrator", integrator, INTEGRATORS)
-        self.integrator = integrator
-        self._method = INTEGRATORS[integrator].code
-        if parallel == "auto":
-            parallel = use_threads(self.num_envs, self._method)
-        check_choice("parallel", parallel, (True, False))
-        self.parallel = parallel
-        self.speed_limit = float("inf") if speed_limit == math.inf else check_positive(
+        self.integrator = check_choice("integrator", integrator, INTEGRATORS)
+        if isinstance(parallel, str) and parallel == "auto":
+            parallel = use_threads(self.num_envs, integrator)
+        self.parallel = check_choice("parallel", parallel, (True, False))
+        self.speed_limit = math.inf if speed_limit == math.inf else check_positive(
             "speed_limit", speed_limit)
         n, d = model.num_particles, model.dim
         shape = (self.num_envs, n, d)
@@ -70,27 +69,31 @@ class ParticleSystem:
         self.v = np.empty(shape)
         self.t = np.zeros(self.num_envs)
         self.control = np.zeros(shape)
-        self.x[:] = model.initial_position
-        self.v[:] = model.initial_velocity
-        self._params = model.kernel_arrays
-        self._walls = model.wall_arrays
-        # the integrator's workspace, for blocks of lane_width systems (see kernels.py, "Lanes")
-        self._lane_width = kernels.lane_width(self.num_envs, self._method)
-        self._scratch, self._lane_scratch = kernels.new_scratch(
-            self.num_envs, n, d, kernels.scratch_slots(self._method, model.spring_ij, d),
-            lanes=self._lane_width)
+        self.x[:] = model.particles.position
+        self.v[:] = model.particles.velocity
+        # the integrator's workspace, for blocks of lane_width systems (lanes.py, "Lanes"), and
+        # its parts for threads
+        self.work, self.lane_width = lanes.new_work(self.num_envs, n, d, integrator,
+                                                    model.spring_ij)
+        self.parts = self.work.split(available_cores() if self.parallel else 1)
+        self.threads = BlockThreads(len(self.parts) - 1) if len(self.parts) > 1 else None
         self.contacts = np.zeros(self.num_envs, dtype=np.int64)
         self.healthy = np.ones(self.num_envs, dtype=np.bool_)
         self._force = np.zeros(shape)
         self._accel = np.zeros(shape)
-        self._advance_call = None  # the compiled step, bound at the first ``step``
-        self._bound_state = (None, None, None, None)
+        self._advance = None  # the compiled step, bound at the first ``step``
+        self._bound_state = None
 
     def __getstate__(self):
         state = self.__dict__.copy()
-        state["_advance_call"] = None  # a compiled entry point does not pickle
-        state["_bound_state"] = (None, None, None, None)
+        state["_advance"] = None  # a compiled entry point does not pickle
+        state["_bound_state"] = None
         return state
+
+    @property
+    def state(self) -> lanes.State:
+        """The state arrays as the kernels take them (the arrays themselves, not copies)."""
+        return lanes.State(self.x, self.v, self.t, self.control)
 
     # --- the handout's solver interface -------------------------------------------------------
 
@@ -132,11 +135,21 @@ class ParticleSystem:
             v = np.ascontiguousarray(y2[:, half:]).reshape(self.v.shape)
         times = self.t if t is None else np.broadcast_to(
             np.asarray(t, dtype=np.float64), (self.num_envs,)).copy()
-        kernels.batch_accelerations(x, v, times, self.control, self._params, self._force,
-                                    self._accel)
+        self.forces(x, v, times)
         b = self.num_envs
         return np.concatenate([v.reshape(b, -1), self._accel.reshape(b, -1)], axis=1).reshape(
             out_shape)
+
+    def forces(self, x=None, v=None, t=None) -> np.ndarray:
+        """The forces f (num_envs, n, d) N at positions ``x``, velocities ``v`` (each
+        (num_envs, n, d)) and times ``t`` (num_envs,), by default the current state, with the
+        current ``control``. Returns an internal buffer (valid until the next call)."""
+        x = self.x if x is None else np.ascontiguousarray(x, dtype=np.float64)
+        v = self.v if v is None else np.ascontiguousarray(v, dtype=np.float64)
+        t = self.t if t is None else np.ascontiguousarray(t, dtype=np.float64)
+        lanes.batch_accelerations(self.model, lanes.State(x, v, t, self.control), self._force,
+                                  self._accel, self.model.dim)
+        return self._force
 
     # --- the package's own integrators -----------------------------------------------------------
 
@@ -148,22 +161,31 @@ class ParticleSystem:
         its state is finite with all speeds <= ``speed_limit``. ``h`` and ``num_substeps`` are
         trusted here (the hot path); callers validate them once.
         """
-        args = (self._method, self.x, self.v, self.t, self.control, float(h), int(num_substeps),
-                self._params, self._walls, self._scratch, self._lane_scratch, self.speed_limit,
-                self.contacts, self.healthy, self._lane_width, self.x.shape[2])
-        state = (self.x, self.v, self.t, self.control)
-        if self._advance_call is None or any(
+        state = self.state
+        stepping = lanes.Stepping(float(h), int(num_substeps))
+        report = lanes.Report(self.contacts, self.healthy, float(self.speed_limit))
+        calls = [(self.model, state, stepping, part, report, INTEGRATORS[self.integrator].code,
+                  self.lane_width, self.model.dim) for part in self.parts]
+        if self._advance is None or any(
                 a is not b for a, b in zip(state, self._bound_state, strict=True)):
-            # looked up once for these argument types (kernels.compiled_entry), and again if a
-            # state array was replaced; the last two arguments, lane width and d, are compiled in
+            # looked up once for these argument types (jit.bind), and again if a state array
+            # was replaced; the integrator, the lane width and d are compiled in
             self._bound_state = state
-            advance = kernels.advance_batch_parallel if self.parallel else kernels.advance_batch
-            self._advance_call = kernels.compiled_entry(advance, args, (len(args) - 2,
-                                                                        len(args) - 1))
-        self._advance_call(*args)
+            self._advance = bind(lanes.advance_batch, calls[0], (5, 6, 7),
+                                 what=self.describe())
+        if self.threads is None:
+            self._advance(*calls[0])
+        else:
+            self.threads.run(self._advance, calls)
+
+    def describe(self) -> str:
+        """One line naming what this system compiles: integrator, d, lanes, threads."""
+        return (f"integrator={self.integrator}, dim={self.model.dim}, "
+                f"{self.lane_width} lane{'s' if self.lane_width > 1 else ''}"
+                f"{f', {len(self.parts)} threads' if self.threads else ''}")
 
     def energy(self) -> np.ndarray:
         """(num_envs, 3) J: kinetic, gravitational (+ attractor) potential, spring potential."""
         out = np.empty((self.num_envs, 3))
-        kernels.batch_energy(self.x, self.v, self._params, out)
+        lanes.batch_energy(self.model, self.x, self.v, out)
         return out

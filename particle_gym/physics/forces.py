@@ -1,0 +1,226 @@
+"""The force objects of the handout, one function each, and the derivative evaluation.
+
+Every function here works on a block of W systems stored lane-last, ``x[i, k, lane]`` =
+coordinate k of particle i in system ``lane`` (see ``lanes.py``), so that the innermost loop of
+every formula runs over the systems with unit stride and compiles to SIMD instructions. Shapes:
+``x, v, ctrl, f, a``: (n, d, W); ``t``: (W,) s; ``tmp``: (>= 3, W) workspace. ``width`` = W
+and ``dim`` = d are compile-time constants (``numba.literally``), so loops over lanes and axes
+have constant trip counts.
+
+The derivative evaluation (``accelerations``) follows the handout's derivEval loop: clear the
+force accumulators, let each force object add its contribution, gather ``f/m``. For a particle
+system the position part of the derivative is the velocity itself, so only ``a = f/m`` is
+returned; the integrators read ``dx/dt = v`` from their stage velocities.
+
+A force type is a bundle of the model (``model.py``), an ``add_<force>`` function here, and one
+line in :func:`forces`; conservative forces also add their potential energy to
+:func:`potential_energy`, and the implicit solver adds their Jacobian (``implicit.py``).
+"""
+
+from __future__ import annotations
+
+import math
+
+from numba import literally
+
+from particle_gym.physics.jit import LANE_FLAGS, kernel, optional
+
+# Below this spring length (m) the spring direction is undefined and the spring adds no force.
+SPRING_MIN_LENGTH = 1e-12
+
+
+@kernel(inline="always", **LANE_FLAGS)
+def spring_geometry(x, v, a, b, lane, dim):
+    """(|l|^2 (m^2), l_dot . l (m^2/s)) of the spring between particles a and b in lane
+    ``lane``, l = x_a - x_b, summed over the ``dim`` axes; shared by the spring force and the
+    implicit solve's spring Jacobian. Inlined, so that a constant ``dim`` unrolls the sum."""
+    length2 = 0.0
+    ldot_l = 0.0
+    for k in range(dim):
+        lk = x[a, k, lane] - x[b, k, lane]
+        length2 += lk * lk
+        ldot_l += (v[a, k, lane] - v[b, k, lane]) * lk
+    return length2, ldot_l
+
+
+@optional
+@kernel(**LANE_FLAGS)
+def add_gravity(gravity, particles, f, width, dim):
+    """Uniform gravity (handout, "Gravity"): f_i += m_i G for every field G."""
+    for g in range(gravity.acceleration.shape[0]):
+        for i in range(f.shape[0]):
+            for k in range(dim):
+                weight = particles.mass[i] * gravity.acceleration[g, k]
+                for lane in range(width):
+                    f[i, k, lane] += weight
+
+
+@optional
+@kernel(**LANE_FLAGS)
+def add_drag(drag, v, f, width, dim):
+    """Viscous drag (handout, "Viscous drag"): f_i -= k_drag v_i."""
+    for q in range(drag.coefficient.shape[0]):
+        for i in range(f.shape[0]):
+            for k in range(dim):
+                for lane in range(width):
+                    f[i, k, lane] -= drag.coefficient[q] * v[i, k, lane]
+
+
+@optional
+@kernel(**LANE_FLAGS)
+def add_springs(springs, x, v, f, width, dim):
+    """Damped springs (handout, "Damped spring"), l = x_a - x_b:
+    f_a = -[ks (|l| - r) + kd (l_dot . l)/|l|] l/|l|,  f_b = -f_a."""
+    for s in range(springs.ij.shape[0]):
+        a = springs.ij[s, 0]
+        b = springs.ij[s, 1]
+        ks = springs.stiffness[s]
+        kd = springs.damping[s]
+        rest = springs.rest_length[s]
+        for lane in range(width):
+            length2, ldot_l = spring_geometry(x, v, a, b, lane, dim)
+            length = math.sqrt(length2)
+            # scalar magnitude over |l|, so that f_a = -coef * l (no force when |l| ~ 0)
+            coef = (ks * (length - rest) + kd * ldot_l / length) / length
+            if not length > SPRING_MIN_LENGTH:
+                coef = 0.0
+            for k in range(dim):
+                fk = coef * (x[a, k, lane] - x[b, k, lane])
+                f[a, k, lane] -= fk
+                f[b, k, lane] += fk
+
+
+@optional
+@kernel(**LANE_FLAGS)
+def add_attractors(attractors, particles, x, f, tmp, width, dim):
+    """Point attractors: f_i -= s m_i (x_i - c) / (|x_i - c|^2 + e^2)^1.5 (s < 0 repels)."""
+    r2, scale = tmp[0], tmp[1]
+    for c in range(attractors.strength.shape[0]):
+        e2 = attractors.softening[c] * attractors.softening[c]
+        for i in range(f.shape[0]):
+            for lane in range(width):
+                r2[lane] = 0.0
+            for k in range(dim):
+                for lane in range(width):
+                    r2[lane] += (x[i, k, lane] - attractors.center[c, k]) ** 2
+            for lane in range(width):
+                scale[lane] = (attractors.strength[c] * particles.mass[i]
+                               / ((r2[lane] + e2) * math.sqrt(r2[lane] + e2)))
+            for k in range(dim):
+                for lane in range(width):
+                    f[i, k, lane] -= scale[lane] * (x[i, k, lane] - attractors.center[c, k])
+
+
+@optional
+@kernel(**LANE_FLAGS)
+def add_winds(winds, t, f, tmp, width, dim):
+    """Uniform time-dependent forces: f_i += base + amplitude sin(omega t + phase)."""
+    s_t = tmp[0]
+    for w in range(winds.angular_frequency.shape[0]):
+        for lane in range(width):
+            s_t[lane] = math.sin(winds.angular_frequency[w] * t[lane] + winds.phase[w])
+        for i in range(f.shape[0]):
+            for k in range(dim):
+                for lane in range(width):
+                    f[i, k, lane] += winds.base[w, k] + winds.amplitude[w, k] * s_t[lane]
+
+
+@kernel(**LANE_FLAGS)
+def forces(model, x, v, t, ctrl, f, tmp, width, dim):
+    """Clear ``f`` and add every force object's contribution at state (x, v, t), lane by lane.
+
+    The control force ``ctrl`` (N, held constant over a step) is the first contribution; the
+    model's force bundles follow (a bundle the model does not have compiles to nothing).
+    """
+    width = literally(width)
+    dim = literally(dim)
+    for i in range(x.shape[0]):
+        for k in range(dim):
+            for lane in range(width):
+                f[i, k, lane] = ctrl[i, k, lane]
+    add_gravity(model.gravity, model.particles, f, width, dim)
+    add_drag(model.drag, v, f, width, dim)
+    add_springs(model.springs, x, v, f, width, dim)
+    add_attractors(model.attractors, model.particles, x, f, tmp, width, dim)
+    add_winds(model.winds, t, f, tmp, width, dim)
+
+
+@kernel(**LANE_FLAGS)
+def accelerations(model, x, v, t, ctrl, f, a, tmp, width, dim):
+    """Derivative evaluation for a block: fill ``f`` (forces, N) and ``a = f/m`` (m/s^2)."""
+    width = literally(width)
+    dim = literally(dim)
+    forces(model, x, v, t, ctrl, f, tmp, width, dim)
+    inv_mass = model.particles.inv_mass
+    for i in range(x.shape[0]):
+        for k in range(dim):
+            for lane in range(width):
+                a[i, k, lane] = f[i, k, lane] * inv_mass[i]
+
+
+# --- energy (per system: x, v (n, d)) -------------------------------------------------------
+
+@kernel(**LANE_FLAGS)
+def kinetic_energy(particles, v):
+    """KE = sum 1/2 m |v|^2 (J) of one system, v (n, d)."""
+    kinetic = 0.0
+    for i in range(v.shape[0]):
+        for k in range(v.shape[1]):
+            kinetic += 0.5 * particles.mass[i] * v[i, k] ** 2
+    return kinetic
+
+
+@optional(absent=0.0)
+@kernel(**LANE_FLAGS)
+def gravity_potential(gravity, particles, x):
+    """U = -sum m G . x (J) of one system."""
+    potential = 0.0
+    for i in range(x.shape[0]):
+        for k in range(x.shape[1]):
+            for g in range(gravity.acceleration.shape[0]):
+                potential -= particles.mass[i] * gravity.acceleration[g, k] * x[i, k]
+    return potential
+
+
+@optional(absent=0.0)
+@kernel(**LANE_FLAGS)
+def attractor_potential(attractors, particles, x):
+    """U = -sum s m / sqrt(|x - c|^2 + e^2) (J) of one system."""
+    potential = 0.0
+    for i in range(x.shape[0]):
+        for c in range(attractors.strength.shape[0]):
+            r2 = 0.0
+            for k in range(x.shape[1]):
+                r2 += (x[i, k] - attractors.center[c, k]) ** 2
+            potential -= (attractors.strength[c] * particles.mass[i]
+                          / math.sqrt(r2 + attractors.softening[c] ** 2))
+    return potential
+
+
+@optional(absent=0.0)
+@kernel(**LANE_FLAGS)
+def spring_energy(springs, x):
+    """U = sum 1/2 ks (|l| - r)^2 (J) of one system."""
+    energy = 0.0
+    for s in range(springs.ij.shape[0]):
+        length2 = 0.0
+        for k in range(x.shape[1]):
+            length2 += (x[springs.ij[s, 0], k] - x[springs.ij[s, 1], k]) ** 2
+        energy += 0.5 * springs.stiffness[s] * (math.sqrt(length2) - springs.rest_length[s]) ** 2
+    return energy
+
+
+@kernel(**LANE_FLAGS)
+def potential_energy(model, x):
+    """Potential energy (J) of the conservative fields (gravity, attractors) of one system."""
+    return (gravity_potential(model.gravity, model.particles, x)
+            + attractor_potential(model.attractors, model.particles, x))
+
+
+@kernel(**LANE_FLAGS)
+def energy(model, x, v, out):
+    """Mechanical energy of one system (x, v (n, d)) into ``out`` (3,) J: kinetic, potential of
+    the fields (gravity, attractors), spring potential."""
+    out[0] = kinetic_energy(model.particles, v)
+    out[1] = potential_energy(model, x)
+    out[2] = spring_energy(model.springs, x)

@@ -1,0 +1,316 @@
+"""Compiling the kernels: one decorator, a compile cache that cannot go stale, and bound calls.
+
+Every compiled function of the package is made with :func:`kernel` (``numba.njit`` with the
+package's flags) and cached on disk by :class:`PackageCache` instead of numba's own cache:
+
+* **Never stale.** numba keys a cached function on its own source file only, so an edit to a
+  function it calls in another file would leave the old machine code in use. Here every cached
+  function is stamped with a hash of all of the package's compiled modules (every file that
+  uses this module; :data:`SOURCE_HASH`) and lives in a directory named after it: any edit to
+  any of them recompiles everything on the next import. A compiled function may therefore read
+  only globals defined in compiled modules (tests/test_jit.py checks it).
+* **Always somewhere to write, or none needed.** The directory is the first writable one of
+  ``$NUMBA_CACHE_DIR/particle_gym-<hash>``, ``particle_gym/__pycache__/numba-<hash>``,
+  ``$XDG_CACHE_HOME`` (or ``~/.cache``) ``/particle_gym/numba-<hash>`` and a folder in the
+  system's temporary directory. If none is writable (a read-only install with no home and no
+  writable temporary directory) the kernels are compiled in memory, with one logged warning.
+* **A damaged cache is rebuilt, not fatal.** An index or data file that cannot be read (truncated,
+  garbled, from an interrupted write) is deleted and the function recompiled, with one logged
+  warning naming the file.
+
+Several processes may compile into the same directory at once: numba writes each file to a
+temporary name and renames it into place.
+
+:func:`bind` looks a compiled specialisation up once for a tuple of arguments (skipping numba's
+type dispatch on every call) and, while a cold compile takes longer than
+:data:`ANNOUNCE_AFTER` seconds, says so once through the ``particle_gym`` logger.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import inspect
+import logging
+import os
+import pathlib
+import re
+import sys
+import tempfile
+import threading
+
+import numba
+from numba.core.caching import CompileResultCacheImpl, FunctionCache, _CacheLocator
+from numba.extending import overload
+
+logger = logging.getLogger("particle_gym")
+
+PACKAGE_DIR = pathlib.Path(__file__).resolve().parent.parent
+# seconds a compile may run before the one-time notice is logged
+ANNOUNCE_AFTER = 1.5
+
+
+# A compiled function's machine code depends on its own source, on the sources of every
+# compiled function it calls and on the module-level constants it reads (numba freezes them).
+# All of these live in the package's *compiled modules*: the files that define compiled
+# functions with ``kernel``.
+_COMPILED = re.compile(rb"^from particle_gym\.physics\.jit import [^\n]*\bkernel\b", re.M)
+
+
+def compiled_sources(package_dir: pathlib.Path) -> list[pathlib.Path]:
+    """The package's compiled modules: this file and every ``.py`` file that imports
+    ``kernel`` from it."""
+    here = pathlib.Path(__file__).resolve()
+    return sorted(p for p in package_dir.rglob("*.py")
+                  if p.resolve() == here or _COMPILED.search(p.read_bytes()))
+
+
+def _source_hash(package_dir: pathlib.Path) -> str:
+    """SHA-256 (hex) over the relative path and bytes of every compiled module."""
+    sha = hashlib.sha256()
+    for path in compiled_sources(package_dir):
+        sha.update(str(path.relative_to(package_dir)).encode())
+        sha.update(b"\0")
+        sha.update(path.read_bytes())
+        sha.update(b"\0")
+    return sha.hexdigest()
+
+
+SOURCE_HASH = _source_hash(PACKAGE_DIR)
+_TAG = SOURCE_HASH[:16]
+
+
+def _writable(path: pathlib.Path) -> bool:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=path).close()
+    except OSError:
+        return False
+    return True
+
+
+def _candidate_dirs() -> list[tuple[str, pathlib.Path]]:
+    """(description, directory) in order of preference."""
+    out = []
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        out.append(("$NUMBA_CACHE_DIR", pathlib.Path(os.environ["NUMBA_CACHE_DIR"])
+                    / f"particle_gym-{_TAG}"))
+    out.append(("the package's __pycache__", PACKAGE_DIR / "__pycache__" / f"numba-{_TAG}"))
+    home_cache = os.environ.get("XDG_CACHE_HOME") or (
+        os.path.join(os.path.expanduser("~"), ".cache") if os.path.expanduser("~") != "~"
+        else "")
+    if home_cache:
+        out.append(("the user cache", pathlib.Path(home_cache) / "particle_gym" / f"numba-{_TAG}"))
+    try:
+        user = str(os.getuid())
+    except AttributeError:  # not on POSIX
+        user = "user"
+    out.append(("the temporary directory",
+                pathlib.Path(tempfile.gettempdir()) / f"particle_gym-{user}-{_TAG}"))
+    return out
+
+
+def _choose_cache_dir() -> pathlib.Path | None:
+    """The first writable candidate; None (compile in memory) if there is none."""
+    tried = []
+    for where, path in _candidate_dirs():
+        if _writable(path):
+            if tried and where != "the package's __pycache__":
+                first_where, first = tried[0]
+                if first_where == "$NUMBA_CACHE_DIR" or where == "the temporary directory":
+                    logger.warning("particle_gym: cannot write compiled kernels to %s (%s); "
+                                   "caching them in %s instead", first, first_where, path)
+            return path
+        tried.append((where, path))
+    logger.warning(
+        "particle_gym: no writable directory for the compiled kernels (tried %s); they are "
+        "compiled in memory in every process. Set NUMBA_CACHE_DIR to a writable directory to "
+        "keep them.", ", ".join(str(p) for _, p in tried))
+    return None
+
+
+CACHE_DIR = _choose_cache_dir()
+
+
+class _PackageLocator(_CacheLocator):
+    """Every function of the package in :data:`CACHE_DIR`, stamped with :data:`SOURCE_HASH`."""
+
+    def __init__(self, py_func):
+        self._lineno = py_func.__code__.co_firstlineno
+        self._py_file = py_func.__code__.co_filename  # numba names it in a warning
+
+    def ensure_cache_path(self):
+        os.makedirs(CACHE_DIR, exist_ok=True)
+
+    def get_cache_path(self):
+        return str(CACHE_DIR)
+
+    def get_source_stamp(self):
+        return SOURCE_HASH
+
+    def get_disambiguator(self):
+        return str(self._lineno)
+
+    @classmethod
+    def from_function(cls, py_func, py_file):
+        return cls(py_func)
+
+
+class _PackageCacheImpl(CompileResultCacheImpl):
+    _locator_classes = [_PackageLocator]
+
+    def __init__(self, py_func):
+        # as numba's _CacheImpl.__init__, with the package's locator only
+        self._lineno = py_func.__code__.co_firstlineno
+        self._locator = _PackageLocator(py_func)
+        module = os.path.splitext(os.path.basename(py_func.__code__.co_filename))[0]
+        self._filename_base = self.get_filename_base(f"{module}.{py_func.__qualname__}",
+                                                     getattr(sys, "abiflags", ""))
+
+
+_warned_damaged = False
+
+
+class PackageCache(FunctionCache):
+    """numba's on-disk cache of one function, in :data:`CACHE_DIR` with the package's stamp;
+    an unreadable file is removed and the function recompiled (one warning per process)."""
+
+    _impl_class = _PackageCacheImpl
+
+    def load_overload(self, sig, target_context):
+        try:
+            return super().load_overload(sig, target_context)
+        except Exception as exc:  # noqa: BLE001 - any unreadable file means: recompile
+            self._discard(exc)
+            return None
+
+    def save_overload(self, sig, data):
+        try:
+            super().save_overload(sig, data)
+        except OSError as exc:  # a full or vanished disk: keep the compiled code in memory
+            logger.warning("particle_gym: could not save a compiled kernel to %s (%s)",
+                           self._cache_path, exc)
+
+    def _discard(self, exc: Exception) -> None:
+        global _warned_damaged
+        index = self._cache_file._index_path
+        if not _warned_damaged:
+            _warned_damaged = True
+            logger.warning("particle_gym: the compile cache file %s could not be read (%s: %s); "
+                           "it is removed and the kernels are compiled again", index,
+                           type(exc).__name__, exc)
+        base = os.path.basename(index).rsplit(".", 1)[0]
+        for name in os.listdir(self._cache_path):
+            if name.startswith(base):
+                with contextlib.suppress(OSError):
+                    os.remove(os.path.join(self._cache_path, name))
+
+
+def kernel(fn=None, *, entry: bool = False, **flags):
+    """``numba.njit(**flags)`` with the package's cache (none if :data:`CACHE_DIR` is None).
+
+    ``entry``: the function is called from Python (an entry point, bound with :func:`bind`).
+    Use as ``@kernel`` or ``@kernel(entry=True, ...)``.
+    """
+    def wrap(f):
+        dispatcher = numba.njit(**flags)(f)
+        if CACHE_DIR is not None:
+            dispatcher._cache = PackageCache(f)
+        dispatcher.entry = entry
+        return dispatcher
+
+    return wrap if fn is None else wrap(fn)
+
+
+# --- bound calls and the one-time compile notice --------------------------------------------
+
+_announced = False
+_announce_lock = threading.Lock()
+
+
+def _announce(what: str) -> None:
+    global _announced
+    with _announce_lock:
+        if _announced:
+            return
+        _announced = True
+    where = f"cached in {CACHE_DIR}" if CACHE_DIR is not None else "not cached (no writable "\
+        "directory)"
+    logger.warning("particle_gym: compiling the physics kernels for %s; this happens once per "
+                   "machine and package version (%s). Run `python -m particle_gym.compile` "
+                   "ahead to do it at install time.", what, where)
+
+
+@contextlib.contextmanager
+def announce_slow_compile(what: str):
+    """Log the one-time compile notice if the block runs longer than ANNOUNCE_AFTER seconds."""
+    timer = threading.Timer(ANNOUNCE_AFTER, _announce, args=(what,))
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+
+
+def bind(dispatcher, args: tuple, literal_args: tuple = (), what: str = "this scene"):
+    """The compiled function ``dispatcher`` runs for ``args``, to be called with arguments of
+    exactly these types (the same arrays, updated in place, and the same constants); the
+    arguments at the indices ``literal_args`` are compiled in as constants (``numba.literally``).
+
+    A numba dispatcher resolves the types of its arguments on every call, which costs about as
+    much as a small chain's whole step; ``Dispatcher.compile(signature)`` compiles, or loads from
+    the cache, the specialisation for the types of ``args`` and returns its entry point, which
+    skips that step (any other return falls back to the dispatcher itself). The entry point checks
+    an argument's item size but not its dtype or layout: a caller must keep passing the very
+    arrays it bound (updated in place) or bind again when one is replaced.
+    """
+    signature = tuple(numba.types.literal(a) if i in literal_args else numba.typeof(a)
+                      for i, a in enumerate(args))
+    with announce_slow_compile(what):
+        entry = dispatcher.compile(signature)
+    return entry if callable(entry) else dispatcher
+
+
+# --- compile-time choices ----------------------------------------------------------------------
+
+# Flags of the innermost kernels (forces, integrators, walls): no reference counting
+# (``_nrt=False``; they allocate nothing and only read and write the arrays they are handed, and
+# numba's atomic reference counts of every array unpacked from a bundle cost more than the
+# arithmetic of a small chain, see docs/benchmarks.md), and ``error_model="numpy"`` (a float
+# division by zero gives inf/nan, which the envs' divergence guard catches, instead of a check on
+# every division that keeps the lane loops from being vectorised). A function compiled so must not
+# allocate arrays.
+LANE_FLAGS = dict(_nrt=False, error_model="numpy")
+
+
+def optional(fn=None, *, absent=None):
+    """``fn(bundle, *args)`` when ``bundle`` is a bundle of the model; ``absent`` (a constant,
+    None for nothing) when the bundle is None.
+
+    The choice is made when the caller is compiled (from the bundle's type), so a model without,
+    say, attractors compiles no attractor loop at all. The result is callable from compiled code
+    only. Use as ``@optional`` or ``optional(fn, absent=0.0)``.
+    """
+    def wrap(fn):
+        names = ", ".join(inspect.signature(fn.py_func).parameters)
+        first = names.split(",")[0]
+        # Generated with fixed arity: compile-time constants (a lane width) keep their literal
+        # types through named arguments, not through *args, and numba wants the typing
+        # function's signature to match the implementation's.
+        scope = {"fn": fn, "absent": absent, "NoneType": numba.types.NoneType}
+        exec(f"def call({names}):\n"
+             f"    raise TypeError('{fn.__name__} is called from compiled code only')\n"
+             f"def present({names}):\n    return fn({names})\n"
+             f"def missing({names}):\n    return absent\n"
+             f"def choose({names}):\n"
+             f"    return missing if isinstance({first}, NoneType) else present\n", scope)
+        call = scope["call"]
+        overload(call, jit_options=LANE_FLAGS, inline="always", prefer_literal=True)(
+            scope["choose"])
+        call.__name__ = call.__qualname__ = fn.__name__
+        call.__doc__ = fn.__doc__
+        call.kernel = fn
+        return call
+
+    return wrap if fn is None else wrap(fn)
