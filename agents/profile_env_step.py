@@ -27,7 +27,7 @@ from pathlib import Path
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecNormalize
 
-from particle_gym.envs.vector import ChainVectorEnv
+from particle_gym.envs.vector import ParticleVectorEnv
 from particle_gym.sb3 import ChainSB3VecEnv
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -57,7 +57,7 @@ def main() -> None:
     parser.add_argument("--log-folder", default="/tmp/particle_gym_profile")
     args = parser.parse_args()
 
-    timed(ChainVectorEnv, "step", "native vector_env.step")
+    timed(ParticleVectorEnv, "step", "native vector_env.step")
     timed(ChainSB3VecEnv, "step_wait", "adapter step_wait")
     timed(VecNormalize, "step_wait", "VecNormalize step_wait (env.step as PPO sees it)")
     timed(PPO, "train", "PPO.train (gradient updates)")

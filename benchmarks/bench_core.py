@@ -33,19 +33,17 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import types
 
 import numpy as np
 from _common import fmt_rate, load_average, machine_header, measure, print_table
 
 from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
-from particle_gym.physics.kernels import (
-    LANE_WIDTH,
-    MAX_COLLISION_PASSES,
-    PENETRATION_TOLERANCE,
-    SPRING_MIN_LENGTH,
-)
+from particle_gym.physics.collisions import MAX_COLLISION_PASSES, PENETRATION_TOLERANCE
+from particle_gym.physics.forces import SPRING_MIN_LENGTH
+from particle_gym.physics.lanes import LANE_WIDTH
 
-H = 0.01  # s, substep (the env default ctrl_dt / substeps = 0.05 / 5)
+H = 0.01  # s, the substep of the benchmark scene
 
 
 def chain_model(n_particles: int = 10):
@@ -86,7 +84,7 @@ class NumpySystem:
         self.integrator = integrator
         self.mass = model.particle_mass[:, None]  # (n, 1) kg
         self.inv_mass = model.particle_inv_mass[:, None]  # (n, 1) 1/kg
-        self.gravity = np.array(model.gravity)  # (n_gravity, d) m/s^2
+        self.gravity = np.array(model.gravity_acceleration)  # (n_gravity, d) m/s^2
         self.drag = np.array(model.drag_coefficient)  # (n_drag,) N s/m
         self.ia = np.array(model.spring_ij[:, 0])
         self.ib = np.array(model.spring_ij[:, 1])
@@ -129,7 +127,7 @@ class NumpySystem:
         return (f + self.end_b @ f_spring) - self.end_a @ f_spring
 
     def collide(self, x, v, v_start, h):
-        """Walls, as ``kernels.collide_substep``; returns (x, v, contacts).
+        """Walls, as ``physics.collisions.collide``; returns (x, v, contacts).
 
         First pass, wall by wall: contact if (X - P).N < eps and N.V < 0. The normal speed at the
         wall, V_N,wall^2 = (N.V)^2 - 2 a_N D with a_N = N.(V - V_start)/h and depth D = (X - P).N
@@ -428,7 +426,7 @@ def main(argv=None) -> int:
     print(f"## 1. Agreement, compiled vs numpy after {args.check_substeps} substeps of h = {H} s")
     print()
     # 1 and 16 systems step as one-lane blocks, LANE_WIDTH + 6 as a full block of LANE_WIDTH
-    # lanes and a padded one (physics/kernels.py, "Lanes")
+    # lanes and a padded one (physics/lanes.py, "Lanes")
     rows = check_agreement(model, 1, args.check_substeps, args.tolerance)
     rows += check_agreement(model, 16, args.check_substeps, args.tolerance)
     rows += check_agreement(model, LANE_WIDTH + 6, args.check_substeps, args.tolerance)
@@ -473,10 +471,11 @@ def speed_section(model, args) -> None:
 def crossover_section(args) -> None:
     print(f"## 3. Serial vs parallel=True over the batch (best of {args.repeats})")
     print()
-    from particle_gym.envs.batch import ChainReachParams
+    from particle_gym.envs import ChainSceneParams, EnvParams
 
     # the env's registered defaults (as in bench_throughput.py) and the heavy setting
-    dflt = ChainReachParams()
+    dflt = types.SimpleNamespace(n_particles=ChainSceneParams().n_particles,
+                                 integrator=EnvParams().integrator, substeps=EnvParams().substeps)
     settings = [(f"default: {dflt.n_particles} particles, {dflt.integrator}, {dflt.substeps} "
                  "substeps/call", dflt.n_particles, dflt.integrator, dflt.substeps),
                 ("heavy: 10 particles, rk4, 10 substeps/call", 10, "rk4", 10)]

@@ -167,7 +167,7 @@ def main(argv=None) -> int:
                 for n in [n for n in args.sizes if n >= saved]:
                     envs, run = vector_case(
                         lambda kw=kwargs, n=n: gym.make_vec(env_id, num_envs=n, **kw), n, rng)
-                    if getattr(envs.unwrapped.batch, "_parallel", True):
+                    if getattr(envs.unwrapped.batch, "parallel", True):
                         raise RuntimeError("--serial-vector could not switch the threads off")
                     add(short, setting, "gym.make_vec, serial", n, (envs, run))
         finally:

@@ -185,9 +185,11 @@ class ChainSB3VecEnv(VecEnv):
         time_limit = truncated & ~terminated
         if dones.any():
             # envs that ended: their last step's info is in final_info, their reset's in info
+            # (where the step's keys are missing altogether if every env ended)
             final_info = info["final_info"]
             keys = [k for k in final_info if not k.startswith("_")]
-            columns = [np.where(dones, final_info[k], info[k]) for k in keys]
+            columns = [np.where(dones, final_info[k], info[k]) if k in info else final_info[k]
+                       for k in keys]
         else:
             keys = [k for k in info if not k.startswith("_")]
             columns = [info[k] for k in keys]

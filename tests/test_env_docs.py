@@ -1,9 +1,10 @@
-"""Each env's docstring is its documentation page (issue 3, STYLE.md pattern 5): checked here
-against the code, so that a default documented as 0.1 for a weight whose code default is 1 (as
-Gymnasium's Reacher-v5 shipped) cannot happen.
+"""Each env's documentation page is its task's docstring, whose Arguments table is generated
+from the env's argument declarations: checked here against the code, so that a default
+documented as 0.1 for a weight whose code default is 1 (as Gymnasium's Reacher-v5 shipped)
+cannot happen, and the hand-written sections against what the env does.
 
-The env's keyword arguments are the fields of its params dataclass
-(``batch_class.params_class``) plus the named parameters of ``__init__`` (``render_mode``).
+The env's keyword arguments are the fields of its scene's, the shared and the task's argument
+dataclasses (with the task's changed defaults) plus ``render_mode``.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ SECTIONS = ["Description", "Action Space", "Observation Space", "Rewards", "Star
 # --- helpers -----------------------------------------------------------------------------------
 
 def env_class(env_id):
-    return type(gym.make(env_id).unwrapped)
+    """The class whose docstring is the env's page: the task."""
+    return type(gym.make(env_id).unwrapped.task)
 
 
 def sections(doc: str) -> dict[str, str]:
@@ -70,22 +72,17 @@ def column(header: list[str], *names: str) -> int:
 
 
 def real_arguments(cls) -> dict[str, tuple[object, str]]:
-    """name -> (default, annotation as written) of every keyword argument of the env."""
+    """name -> (default, annotation as written) of every keyword argument of the env of task
+    ``cls``."""
+    from particle_gym.envs import EnvParams
+
     args = {}
-    for field in dataclasses.fields(cls.batch_class.params_class):
-        if field.default is not dataclasses.MISSING:
-            default = field.default
-        else:
-            default = field.default_factory()
-        annotation = field.type if isinstance(field.type, str) else field.type.__name__
-        args[field.name] = (default, annotation)
-    for name, parameter in inspect.signature(cls.__init__).parameters.items():
-        if name == "self" or parameter.kind in (parameter.VAR_KEYWORD, parameter.VAR_POSITIONAL):
-            continue
-        annotation = parameter.annotation
-        if not isinstance(annotation, str):
-            annotation = getattr(annotation, "__name__", str(annotation))
-        args[name] = (parameter.default, annotation)
+    for params in (cls.scene_params, EnvParams, cls.Params):
+        for field in dataclasses.fields(params):
+            default = cls.defaults.get(field.name, field.default)
+            annotation = field.type if isinstance(field.type, str) else field.type.__name__
+            args[field.name] = (default, annotation)
+    args["render_mode"] = (None, "str | None")
     return args
 
 
@@ -207,7 +204,7 @@ def test_observation_table_covers_the_observation_exactly(env_id, kwargs):
     and each row has a unit."""
     env = gym.make(env_id, **kwargs)
     p = env.unwrapped.params
-    header, rows = markdown_table(sections(inspect.getdoc(type(env.unwrapped)))[
+    header, rows = markdown_table(sections(inspect.getdoc(env_class(env_id)))[
         "Observation Space"])
     index_col = column(header, "index", "num")
     unit_col = column(header, "unit")

@@ -27,6 +27,8 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 import particle_gym
 
 ENV_IDS = list(particle_gym.ENVS)
+# the tasks whose scene is the plain chain of the ODE written here (ChainHold adds a wind)
+CHAIN_IDS = ["particle_gym/ChainReach-v0", "particle_gym/ChainBounce-v0"]
 REACH = "particle_gym/ChainReach-v0"
 
 
@@ -743,7 +745,7 @@ ORDERS = {"euler": 1, "semi_implicit_euler": 1, "midpoint": 2, "rk4": 4, "verlet
 
 @pytest.mark.parametrize("integrator", list(ORDERS))
 @pytest.mark.parametrize("dim", [2, 3])
-@pytest.mark.parametrize("env_id", ENV_IDS)
+@pytest.mark.parametrize("env_id", CHAIN_IDS)
 def test_zero_action_rollout_converges_to_solve_ivp(env_id, dim, integrator):
     """A chain in mid-air (no wall is touched: n_contacts == 0 on every step) for 10 steps =
     0.5 s, against solve_ivp of the same ODE written independently above.
@@ -771,7 +773,7 @@ def test_zero_action_rollout_converges_to_solve_ivp(env_id, dim, integrator):
     assert np.all(np.abs(orders - ORDERS[integrator]) <= 0.3), (errors, orders)
 
 
-@pytest.mark.parametrize("env_id", ENV_IDS)
+@pytest.mark.parametrize("env_id", CHAIN_IDS)
 def test_default_integrator_error_matches_its_richardson_estimate(env_id):
     """At the registered default (rk4 at ctrl_dt / substeps), the error against solve_ivp at
     each step's end is bounded by what the integrator's own step halving predicts: for order
@@ -793,7 +795,7 @@ def test_default_integrator_error_matches_its_richardson_estimate(env_id):
     assert 0.8 * estimate.max() <= error.max() <= 1.25 * estimate.max()
 
 
-@pytest.mark.parametrize("env_id", ENV_IDS)
+@pytest.mark.parametrize("env_id", CHAIN_IDS)
 @pytest.mark.parametrize("dim", [2, 3])
 def test_free_fall_with_drag_matches_closed_form(env_id, dim):
     """Zero stiffness and damping: the particles are independent, m dv/dt = m g - c v, so with
@@ -840,7 +842,7 @@ def test_free_fall_with_drag_matches_closed_form(env_id, dim):
 
 
 @pytest.mark.parametrize("actuated", ["all", "head"])
-@pytest.mark.parametrize("env_id", ENV_IDS)
+@pytest.mark.parametrize("env_id", CHAIN_IDS)
 def test_action_is_a_constant_force_of_max_force_times_action(env_id, actuated):
     """No gravity, drag or springs: each actuated particle moves as x0 + v0 t + F t^2/(2 m) with
     F = max_force * action (entry i * dim + k: particle i, axis k), the others as x0 + v0 t.

@@ -116,9 +116,10 @@ def oracle_collide(scene, x, v, v_start, h):
     of the substep.
 
     Handout detection and response V' = V_T - k_r V_N, with the two refinements documented in
-    ``physics.collisions.collide``: V_N is the normal speed at the wall, |V_N,wall|^2 = V_N^2 - 2 a_N D
-    for a particle found a depth D behind it (a_N = N.(V - V_start)/h), and resting contact
-    (k_r = 0) when that is <= 0 or the inbound speed is at most 3 times what the substep added.
+    ``physics.collisions.collide``: V_N is the normal speed at the wall,
+    |V_N,wall|^2 = V_N^2 - 2 a_N D for a particle found a depth D behind it
+    (a_N = N.(V - V_start)/h), and resting contact (k_r = 0) when that is <= 0 or the inbound
+    speed is at most 3 times what the substep added.
     Then, for walls meeting at less than 90 degrees, passes over the walls repeat until the
     particle is behind none (by more than 1e-12 m)."""
     x, v = x.copy(), v.copy()

@@ -687,7 +687,7 @@ def test_8_chain_on_the_floor_comes_to_rest_without_jitter_or_sinking(rng, integ
     b.add_drag(0.05)
     b.add_box([-1.0, 0.0], [2.0, 2.0], restitution=0.8)
     model = b.finalize()
-    # the env's default 5 substeps per 50 ms action, or more if the integrator needs them
+    # 5 substeps per 50 ms action (the envs default to 3), or more if the integrator needs them
     substeps = max(5, auto_substeps(model, integrator, 0.05))
     h = 0.05 / substeps
     system = ParticleSystem(model, integrator=integrator)

@@ -164,7 +164,7 @@ def test_autoreset_mode_is_declared_in_metadata(mode):
     assert vec.metadata["autoreset_mode"] == AutoresetMode(mode)
 
 
-@pytest.mark.parametrize("mode", [AutoresetMode.DISABLED, "sometimes"])
+@pytest.mark.parametrize("mode", ["sometimes", 2])
 def test_unsupported_autoreset_mode_raises(mode):
     with pytest.raises(ValueError, match="autoreset_mode"):
         gym.make_vec(REACH, num_envs=2, autoreset_mode=mode)

@@ -63,6 +63,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from particle_gym.bench.scenes import Scene
+from particle_gym.physics.jit import bind
 from particle_gym.physics.lanes import State, batch_accelerations
 
 # m/s: an arrival at most this fast ends in contact instead of a bounce (the model's rest speed)
@@ -144,18 +145,36 @@ class Reference:
         return len(self.events_of("lift"))
 
 
+class _Evaluator:
+    """The compiled derivative evaluation of one model, bound once (numba's type dispatch on a
+    model's bundles costs far more than a small system's forces), with its own buffers."""
+
+    def __init__(self, model):
+        n, d = model.num_particles, model.dim
+        self.state = State(np.zeros((1, n, d)), np.zeros((1, n, d)), np.zeros(1),
+                           np.zeros((1, n, d)))
+        self.f, self.a = np.zeros((1, n, d)), np.zeros((1, n, d))
+        self.args = (model, self.state, self.f, self.a, d)
+        self.call = bind(batch_accelerations, self.args, literal_args=(4,))
+
+
+_EVALUATORS: dict[int, tuple] = {}
+
+
 def _accelerations(model, x: np.ndarray, v: np.ndarray, t: float, ctrl: np.ndarray) -> np.ndarray:
     """The physics: unconstrained accelerations a = f(x, v, t) / m (n, d) m/s^2 of one system
     at positions x (n, d) m, velocities v (n, d) m/s, time t s, control force ctrl (n, d) N.
     The only call into ``particle_gym.physics`` from the reference."""
-    n, d = x.shape
-    state = State(np.ascontiguousarray(x).reshape(1, n, d), np.ascontiguousarray(v).reshape(
-        1, n, d), np.array([float(t)]), np.ascontiguousarray(ctrl, dtype=np.float64).reshape(
-        1, n, d))
-    f = np.empty((1, n, d))
-    a = np.empty((1, n, d))
-    batch_accelerations(model, state, f, a, d)
-    return a[0]
+    entry = _EVALUATORS.get(id(model))
+    if entry is None or entry[0] is not model:
+        entry = _EVALUATORS[id(model)] = (model, _Evaluator(model))
+    ev = entry[1]
+    ev.state.x[0] = x
+    ev.state.v[0] = v
+    ev.state.t[0] = t
+    ev.state.control[0] = ctrl
+    ev.call(*ev.args)
+    return ev.a[0].copy()
 
 
 class _Segment:

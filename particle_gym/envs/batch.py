@@ -59,6 +59,12 @@ class Arguments:
     def asdict(self) -> dict:
         return {n: getattr(p, n) for p in self._parts for n in p.names()}
 
+    def __eq__(self, other):
+        return isinstance(other, Arguments) and self.asdict() == other.asdict()
+
+    def __hash__(self):
+        return hash(tuple(self.asdict().items()))
+
     def __repr__(self):
         return "Arguments(" + ", ".join(f"{k}={v!r}" for k, v in self.asdict().items()) + ")"
 

@@ -9,6 +9,7 @@ the chain in a box (:func:`chain_scene`, from :class:`ChainSceneParams`); any mo
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +30,9 @@ class Scene:
         particle_size: m, a length the renderer scales the particles by (a spring's rest
             length for the chain).
         name: shown in the window title.
+        chain: True for the package's chain (a straight chain along x, which the chain tasks
+            lay at their own start height); a scene of your own starts where its builder put
+            the particles.
     """
 
     model: Model
@@ -37,6 +41,7 @@ class Scene:
     actuated: np.ndarray
     particle_size: float
     name: str = "scene"
+    chain: bool = False
 
     @property
     def dim(self) -> int:
@@ -98,7 +103,11 @@ def _box_size(name, value, params):
     if sizes is None or len(sizes) != dim:
         raise InvalidArgumentError(f"{name} must be one length or {dim} lengths (m) in "
                                    f"(0, 1000], got {value!r}")
-    return tuple(real(name, s, 0.0, 1000.0, low_open=True) for s in sizes)
+    try:
+        return tuple(real(name, s, 0.0, 1000.0, low_open=True) for s in sizes)
+    except InvalidArgumentError:
+        raise InvalidArgumentError(f"{name} must be one length or {dim} finite lengths (m) in "
+                                   f"(0, 1000], got {value!r}") from None
 
 
 @dataclass(frozen=True)
@@ -112,7 +121,7 @@ class ChainSceneParams(Params):
     particle_mass: float = arg(0.1, "kg", "mass of each particle", low=1e-3, high=1e3)
     spring_stiffness: float = arg(100.0, "N/m", "stiffness k_s of each neighbour spring",
                                   low=0.0, high=1e8)
-    spring_damping: float = arg(0.5, "N s/m", "damping k_d of each spring", low=0.0, high=1e4)
+    spring_damping: float = arg(0.5, "N s/m", "damping k_d of each spring", low=0.0, high=1e8)
     rest_length: float = arg(0.2, "m", "rest length of each spring", low=0.0, high=100.0,
                              low_open=True)
     gravity: float = arg(9.81, "m/s^2", "gravitational acceleration along -y", low=0.0,
@@ -163,5 +172,6 @@ def chain_scene(params: ChainSceneParams, extra=None, name: str = "chain") -> Sc
     b.add_box(lower, upper, p.restitution)
     if extra is not None:
         extra(b)
-    return Scene.from_model(b.finalize(), lower, upper, p.actuated, particle_size=p.rest_length,
-                            name=name)
+    scene = Scene.from_model(b.finalize(), lower, upper, p.actuated,
+                             particle_size=p.rest_length, name=name)
+    return dataclasses.replace(scene, chain=True)

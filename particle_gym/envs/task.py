@@ -155,14 +155,16 @@ class Task:
 
 
 class ChainTask(Task):
-    """A task on the chain scene that starts the chain lying straight at ``start_height`` (m)."""
+    """A task that starts the package's chain lying straight at ``start_height`` (m); on a scene
+    of your own (``Scene.chain`` False) the particles start where its builder put them."""
 
     start_height = 0.1
 
     def reset_env(self, env, rng, options, x, v):
         s = self.env.reset_noise_scale
         x[:] = self.scene.model.particles.position
-        x[:, 1] = self.start_height
+        if self.scene.chain:
+            x[:, 1] = self.start_height
         x += rng.uniform(-s, s, size=x.shape)
         v[:] = rng.uniform(-s, s, size=x.shape)
         np.clip(x, self.scene.lower, self.scene.upper, out=x)

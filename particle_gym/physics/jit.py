@@ -146,7 +146,13 @@ class _PackageLocator(_CacheLocator):
         return str(CACHE_DIR)
 
     def get_source_stamp(self):
-        return SOURCE_HASH
+        # the package's compiled modules, and the function's own file (a task of a user's
+        # own, outside the package, is recompiled when its file changes, as numba would)
+        try:
+            own = hashlib.sha256(pathlib.Path(self._py_file).read_bytes()).hexdigest()
+        except OSError:
+            own = ""
+        return SOURCE_HASH, own
 
     def get_disambiguator(self):
         return str(self._lineno)
@@ -309,6 +315,7 @@ def optional(fn=None, *, absent=None):
         overload(call, jit_options=LANE_FLAGS, inline="always", prefer_literal=True)(
             scope["choose"])
         call.__name__ = call.__qualname__ = fn.__name__
+        call.__module__ = fn.__module__
         call.__doc__ = fn.__doc__
         call.kernel = fn
         return call

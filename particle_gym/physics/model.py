@@ -186,6 +186,7 @@ _FLAT_NAMES = {
     "wind_angular_frequency": ("winds", "angular_frequency"), "wind_phase": ("winds", "phase"),
     "wall_point": ("walls", "point"), "wall_normal": ("walls", "normal"),
     "wall_restitution": ("walls", "restitution"),
+    "contact_epsilon": ("walls", "contact_epsilon"),
 }
 
 
@@ -194,6 +195,8 @@ def _flat(bundle_name: str, field: str):
         bundle = getattr(model, bundle_name)
         if bundle is not None:
             return getattr(bundle, field)
+        if field == "contact_epsilon":
+            return 0.0
         d = model.dim
         shape = {"ij": (0, 2), "acceleration": (0, d), "center": (0, d), "base": (0, d),
                  "amplitude": (0, d), "point": (0, d), "normal": (0, d)}.get(field, (0,))
@@ -377,6 +380,7 @@ class ModelBuilder:
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
-    a = np.ascontiguousarray(a, dtype=np.float64).copy()
+    """A read-only C-contiguous copy of ``a`` (its dtype kept)."""
+    a = np.ascontiguousarray(a).copy()
     a.setflags(write=False)
     return a

@@ -69,14 +69,14 @@ class ChainHold(ChainTask):
 
     ## Observation Space
 
-    ``Box(low, high, (2 n d + 3 d,), float64)``, finite bounds as in ChainReach:
+    ``Box(low, high, (2 n d + 2 d + 1,), float64)``, finite bounds as in ChainReach:
 
     | index                     | observation                               | unit |
     |---------------------------|-------------------------------------------|------|
     | 0 .. 2 n d - 1            | positions, then velocities, particle-major | m, m/s |
     | 2 n d .. 2 n d + d - 1    | target position                           | m    |
     | 2 n d + d .. 2 n d + 2d-1 | target - tail position                    | m    |
-    | 2 n d + 2d .. 2 n d + 3d-1| the wind force on each particle now       | N    |
+    | 2 n d + 2 d               | the wind force on each particle now, on x | N    |
 
     ## Rewards
 
@@ -136,8 +136,9 @@ class ChainHold(ChainTask):
 
     def observation_bounds(self):
         size = self.scene.upper - self.scene.lower
-        return (np.concatenate([self.scene.lower, -size, -np.abs(self._wind)]),
-                np.concatenate([self.scene.upper, size, np.abs(self._wind)]))
+        wind = max(abs(float(self._wind[0])), 1e-9)  # a bound, also without wind
+        return (np.concatenate([self.scene.lower, -size, [-wind]]),
+                np.concatenate([self.scene.upper, size, [wind]]))
 
     def _arrays(self, batch):
         p = self.params
@@ -166,8 +167,8 @@ def _observe_env(task, e, x, v, obs):
         offset = task.target[e, k] - x[e, x.shape[1] - 1, k]
         obs[e, j + k] = task.target[e, k]
         obs[e, j + d + k] = offset
-        obs[e, j + 2 * d + k] = task.wind[k] * gust
         distance2 += offset * offset
+    obs[e, j + 2 * d] = task.wind[0] * gust
     return math.sqrt(distance2), task.wind[0] * gust
 
 

@@ -1,0 +1,229 @@
+"""The compile cache (physics/jit.py): never stale, always somewhere to write or none needed,
+rebuilt when damaged, shared by concurrent processes; and what compiled code may read.
+
+The cache tests run the package in fresh processes, from a copy of it when they edit it.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+import types
+from pathlib import Path
+
+import numba
+import pytest
+
+import particle_gym
+from particle_gym.physics import jit
+
+PACKAGE = Path(particle_gym.__file__).resolve().parent
+
+# a small computation through a cached entry point whose result depends on forces.py
+PROBE = textwrap.dedent("""
+    import logging, sys
+    logging.basicConfig(level=logging.WARNING, format="LOG %(message)s")
+    from particle_gym.physics import ModelBuilder, ParticleSystem
+    from particle_gym.physics import jit
+    b = ModelBuilder(dim=2)
+    b.add_particle([0.0, 1.0], mass=2.0)
+    b.add_gravity([0.0, -9.81])
+    system = ParticleSystem(b.finalize())
+    system.step(0.1, 1)
+    print("RESULT", repr(float(system.v[0, 0, 1])), "CACHE", jit.CACHE_DIR)
+""")
+
+
+def run_probe(cwd: Path, env: dict, code: str = PROBE) -> subprocess.CompletedProcess:
+    out = subprocess.run([sys.executable, "-c", code], cwd=cwd, env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out
+
+
+def result(out) -> float:
+    line = [x for x in out.stdout.splitlines() if x.startswith("RESULT")][-1]
+    return float(line.split()[1])
+
+
+@pytest.fixture
+def package_copy(tmp_path):
+    """A copy of the package's sources under tmp_path (importable from there), and an
+    environment whose numba cache is empty and private."""
+    shutil.copytree(PACKAGE, tmp_path / "particle_gym",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    env = dict(os.environ, PYTHONPATH=str(tmp_path), NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    return tmp_path, env
+
+
+@pytest.mark.slow
+def test_an_edit_to_another_compiled_module_recompiles(package_copy):
+    # the cached entry point is in lanes.py; the edit is in forces.py, which it calls: numba's
+    # own cache (keyed on lanes.py alone) would keep running the old gravity
+    root, env = package_copy
+    first = run_probe(root, env)
+    assert result(first) == pytest.approx(-0.981, rel=1e-12)
+    assert str(root / "cache") in first.stdout
+    again = run_probe(root, env)
+    assert result(again) == result(first)
+    forces = root / "particle_gym" / "physics" / "forces.py"
+    source = forces.read_text()
+    edited = source.replace("weight = particles.mass[i] * gravity.acceleration[g, k]",
+                            "weight = 2.0 * particles.mass[i] * gravity.acceleration[g, k]")
+    assert edited != source
+    forces.write_text(edited)
+    after = run_probe(root, env)
+    assert result(after) == pytest.approx(-1.962, rel=1e-12)
+
+
+@pytest.mark.slow
+def test_a_damaged_cache_is_rebuilt_with_one_warning(package_copy):
+    root, env = package_copy
+    good = result(run_probe(root, env))
+    files = list((root / "cache").rglob("*.nb*"))
+    assert any(f.suffix == ".nbi" for f in files) and any(f.suffix == ".nbc" for f in files)
+    for i, f in enumerate(sorted(files)):
+        data = f.read_bytes()
+        # truncate some, garble the others
+        f.write_bytes(data[: len(data) // 3] if i % 2 else b"not a pickle" + data[:7])
+    damaged = run_probe(root, env)
+    assert result(damaged) == good
+    warnings = [x for x in damaged.stderr.splitlines() if "could not be read" in x]
+    assert len(warnings) == 1, damaged.stderr
+    # and the rebuilt cache is used quietly next time
+    clean = run_probe(root, env)
+    assert result(clean) == good and "could not be read" not in clean.stderr
+
+
+@pytest.mark.slow
+def test_an_unwritable_cache_location_falls_back(package_copy):
+    # NUMBA_CACHE_DIR, the package's __pycache__ and the user cache cannot be created (a file
+    # stands in the way of each): the temporary directory takes the cache, with a warning
+    root, env = package_copy
+    blocker = root / "blocker"
+    blocker.write_text("a file, not a directory")
+    (root / "particle_gym" / "__pycache__").write_text("a file, not a directory")
+    env = {k: v for k, v in env.items() if k not in ("HOME", "XDG_CACHE_HOME")}
+    env.update(NUMBA_CACHE_DIR=str(blocker / "cache"), XDG_CACHE_HOME=str(blocker / "home"),
+               TMPDIR=str(root / "tmp"))
+    (root / "tmp").mkdir()
+    out = run_probe(root, env)
+    assert result(out) == pytest.approx(-0.981, rel=1e-12)
+    assert str(root / "tmp") in out.stdout.split("CACHE")[1]
+    assert any("cannot write compiled kernels" in x for x in out.stderr.splitlines()), out.stderr
+
+
+@pytest.mark.slow
+def test_no_writable_location_compiles_in_memory(package_copy):
+    # nothing is writable: simulated by making every candidate directory unwritable from the
+    # inside (the test runs as any user, root included)
+    root, env = package_copy
+    code = textwrap.dedent("""
+        import pathlib, sys, tempfile
+        # every directory the cache could use is a path under a file
+        blocker = pathlib.Path(sys.argv[1])
+        tempfile.gettempdir = lambda: str(blocker / "tmp")
+        """) + PROBE
+    blocker = root / "blocker"
+    blocker.write_text("x")
+    (root / "particle_gym" / "__pycache__").write_text("x")
+    env = {k: v for k, v in env.items() if k not in ("HOME", "XDG_CACHE_HOME")}
+    env.update(NUMBA_CACHE_DIR=str(blocker / "cache"), XDG_CACHE_HOME=str(blocker / "home"))
+    out = subprocess.run([sys.executable, "-c", code, str(blocker)], cwd=root, env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert result(out) == pytest.approx(-0.981, rel=1e-12)
+    assert "CACHE None" in out.stdout
+    assert any("compiled in memory" in x for x in out.stderr.splitlines()), out.stderr
+
+
+@pytest.mark.slow
+def test_four_cold_processes_compile_into_one_cache_at_once(package_copy):
+    root, env = package_copy
+    procs = [subprocess.Popen([sys.executable, "-c", PROBE], cwd=root, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for _ in range(4)]
+    outs = [p.communicate(timeout=900) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outs]
+    values = {float([x for x in o[0].splitlines() if x.startswith("RESULT")][0].split()[1])
+              for o in outs}
+    assert len(values) == 1 and values.pop() == pytest.approx(-0.981, rel=1e-12)
+    # the cache they wrote together loads
+    assert result(run_probe(root, env)) == pytest.approx(-0.981, rel=1e-12)
+
+
+# --- what compiled code may read --------------------------------------------------------------
+
+
+def _compiled_module_names() -> list[str]:
+    return [".".join(("particle_gym", *p.relative_to(PACKAGE).with_suffix("").parts))
+            for p in jit.compiled_sources(PACKAGE)]
+
+
+def _kernels(module) -> list:
+    out = []
+    for value in vars(module).values():
+        if isinstance(value, numba.core.registry.CPUDispatcher) and (
+                value.py_func.__module__ == module.__name__):
+            out.append(value.py_func)
+        kernel = getattr(value, "kernel", None)  # jit.optional wrappers
+        if isinstance(kernel, numba.core.registry.CPUDispatcher):
+            out.append(kernel.py_func)
+    return out
+
+
+def _global_names(fn) -> set[str]:
+    names = set()
+    for node in ast.walk(ast.parse(textwrap.dedent(inspect_source(fn)))):
+        if isinstance(node, ast.Name) and isinstance(node.ctx, ast.Load):
+            names.add(node.id)
+    return names - set(fn.__code__.co_varnames) - set(dir(__builtins__))
+
+
+def inspect_source(fn) -> str:
+    import inspect
+
+    return inspect.getsource(fn)
+
+
+def test_compiled_code_reads_globals_from_compiled_modules_only():
+    """numba freezes the globals a compiled function reads; the cache stamp covers the compiled
+    modules only, so a constant from any other module would go stale in the cache."""
+    compiled = set(_compiled_module_names())
+    assert {"particle_gym.physics.forces", "particle_gym.envs.step",
+            "particle_gym.tasks.reach"} <= compiled
+    checked = 0
+    for name in sorted(compiled):
+        module = importlib.import_module(name)
+        for fn in _kernels(module):
+            for g in _global_names(fn):
+                value = fn.__globals__.get(g)
+                if value is None or isinstance(value, (types.ModuleType, type)):
+                    continue  # numpy, math, numba, classes such as a NamedTuple bundle
+                origin = getattr(value, "__module__", None) or getattr(
+                    getattr(value, "py_func", None), "__module__", None)
+                if origin is not None and not origin.startswith("particle_gym"):
+                    continue  # a numpy/numba function
+                if origin is not None:
+                    assert origin in compiled, f"{fn.__qualname__} reads {g} from {origin}"
+                else:  # a constant: it must be assigned in a compiled module
+                    assert any(g in vars(importlib.import_module(m)) and _assigned_in(m, g)
+                               for m in compiled), f"{fn.__qualname__} reads constant {g}"
+                checked += 1
+    assert checked > 50
+
+
+def _assigned_in(module_name: str, name: str) -> bool:
+    path = Path(importlib.import_module(module_name).__file__)
+    tree = ast.parse(path.read_text())
+    for node in tree.body:
+        targets = node.targets if isinstance(node, ast.Assign) else (
+            [node.target] if isinstance(node, ast.AnnAssign) else [])
+        if any(isinstance(t, ast.Name) and t.id == name for t in targets):
+            return True
+    return False
