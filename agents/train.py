@@ -37,7 +37,8 @@ line naming it. Then everything lands in one run folder::
 Ctrl-C (SIGINT) during training stops it cleanly: the model and its statistics at that step are
 saved as ``final_model.zip`` and ``vecnormalize.pkl``, ``interrupted.yml`` records the step, and
 the script prints where they are and the commands that evaluate or resume the run; it exits
-with status 130 without the final evaluation.
+with status 130 without the final evaluation. ``--resume`` continues from the saved model and
+statistics in a new run folder (SAC without its replay buffer, which is not saved).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ import difflib
 import inspect
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -600,7 +602,8 @@ def prepare_resume(args: argparse.Namespace) -> Setup:
 def save_model(model: BaseAlgorithm, run_dir: Path) -> list[Path]:
     """``final_model.zip`` (+ ``vecnormalize.pkl`` if the model normalises) in ``run_dir``; a
     second Ctrl-C while they are written is ignored, so neither file is left half-written."""
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    in_main_thread = threading.current_thread() is threading.main_thread()  # signal's condition
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main_thread else None
     try:
         paths = [run_dir / "final_model.zip"]
         model.save(paths[0])
@@ -609,7 +612,8 @@ def save_model(model: BaseAlgorithm, run_dir: Path) -> list[Path]:
             paths.append(run_dir / "vecnormalize.pkl")
             vec_normalize.save(str(paths[1]))
     finally:
-        signal.signal(signal.SIGINT, previous)
+        if in_main_thread:
+            signal.signal(signal.SIGINT, previous)
     return paths
 
 
