@@ -40,12 +40,29 @@ float32 from ``VecNormalize``; casting once here halves the replay buffer of SAC
 on the way. ``obs_dtype=np.float64`` returns the float64 observations unchanged (bitwise those of
 the single env). ``terminal_observation`` has the same dtype as the observations.
 
+Subprocesses. ``make_vec_env(..., vec_env_cls=SubprocVecEnv, start_method=...)`` returns SB3's
+own ``SubprocVecEnv`` (or ``DummyVecEnv``) over ``n_envs`` single envs, one per worker process,
+with the same seeding, observation dtype and time limit as the native adapter. It works with
+every start method however the calling script imports the package: the workers build their env
+from ``"particle_gym:<env_id>"``, Gymnasium's ``module:id`` form, which imports ``particle_gym``
+in the worker before the id is looked up. (A ``spawn`` or ``forkserver`` worker starts a fresh
+interpreter that re-imports the main script without running its ``if __name__ == "__main__":``
+block, so an id registered only there is unknown to it: SB3's own ``make_vec_env`` then fails
+with ``NamespaceNotFound`` in each worker and only ``ConnectionResetError`` or ``EOFError`` in
+the main process.) One env is built, reset and stepped in the calling process first, so a bad
+argument raises its ``ValueError`` there, and the workers load the compiled kernels from the
+numba cache rather than each compiling them. One native batch in one process is much faster
+than single envs in subprocesses for these envs (a step takes microseconds, a round trip to a
+worker much longer); subprocesses are for code that needs SB3's own VecEnv classes.
+
 Importing this module requires stable-baselines3 (``pip install "particle-gym[train]"``);
 ``import particle_gym`` does not import it.
 """
 
 from __future__ import annotations
 
+import functools
+import multiprocessing
 import warnings
 from collections.abc import Sequence
 from typing import Any
@@ -56,6 +73,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 try:
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
     from stable_baselines3.common.vec_env.base_vec_env import (
         VecEnv,
         VecEnvIndices,
@@ -263,10 +281,77 @@ class ChainSB3VecEnv(VecEnv):
         return [False for _ in self._get_indices(indices)]
 
 
+def worker_env_id(env_id: str) -> str:
+    """``env_id`` in Gymnasium's ``module:id`` form, ``"particle_gym:<env_id>"``, so that
+    ``gym.make`` imports the package in whatever process it runs; an id that names its module
+    already is returned as it is."""
+    return env_id if ":" in env_id else f"particle_gym:{env_id}"
+
+
+class CastObservation(gym.ObservationWrapper):
+    """A single env's observations as ``dtype``, with the bounds of :class:`ChainSB3VecEnv`'s
+    observation space (the float64 bounds rounded to ``dtype``)."""
+
+    def __init__(self, env: gym.Env, dtype):
+        super().__init__(env)
+        self.dtype = np.dtype(dtype)
+        space = env.observation_space
+        self.observation_space = spaces.Box(space.low.astype(self.dtype),
+                                            space.high.astype(self.dtype), dtype=self.dtype)
+
+    def observation(self, observation):
+        return np.asarray(observation, dtype=self.dtype)
+
+
+def _make_single_env(env_id: str, obs_dtype: np.dtype, action_seed: int | None,
+                     env_kwargs: dict) -> gym.Env:
+    """A worker's env (module-level, so that a worker unpickles it by reference)."""
+    env = gym.make(worker_env_id(env_id), **env_kwargs)
+    if obs_dtype != env.observation_space.dtype:
+        env = CastObservation(env, obs_dtype)
+    if action_seed is not None:
+        env.action_space.seed(action_seed)
+    return env
+
+
+def _check_vec_env_cls(vec_env_cls, start_method):
+    sb3_classes = (DummyVecEnv, SubprocVecEnv)
+    if vec_env_cls is not None and not (
+            isinstance(vec_env_cls, type) and issubclass(vec_env_cls, sb3_classes)):
+        raise ValueError(f"vec_env_cls must be None (one native batch), DummyVecEnv or "
+                         f"SubprocVecEnv (or a subclass), got {vec_env_cls!r}")
+    if start_method is None:
+        return
+    if vec_env_cls is None or not issubclass(vec_env_cls, SubprocVecEnv):
+        raise ValueError(f"start_method is for vec_env_cls=SubprocVecEnv, got start_method="
+                         f"{start_method!r} with vec_env_cls={vec_env_cls!r}")
+    methods = multiprocessing.get_all_start_methods()
+    if start_method not in methods:
+        raise ValueError(f"start_method must be None or one of {methods}, got {start_method!r}")
+
+
+def _sb3_vec_env(env_id: str, n_envs: int, seed: int | None, obs_dtype: np.dtype,
+                 vec_env_cls: type, start_method: str | None, env_kwargs: dict) -> VecEnv:
+    """SB3's ``vec_env_cls`` over ``n_envs`` single envs made from the module-form id."""
+    # validate the arguments here, and load (or compile once) the kernels into the numba cache
+    probe = _make_single_env(env_id, obs_dtype, None, env_kwargs)
+    probe.reset(seed=0)
+    probe.step(np.zeros(probe.action_space.shape, probe.action_space.dtype))
+    probe.close()
+    env_fns = [functools.partial(_make_single_env, env_id, obs_dtype,
+                                 None if seed is None else seed + i, env_kwargs)
+               for i in range(n_envs)]
+    if issubclass(vec_env_cls, SubprocVecEnv):
+        return vec_env_cls(env_fns, start_method=start_method)
+    return vec_env_cls(env_fns)
+
+
 def make_vec_env(env_id: str = "particle_gym/ChainReach-v0", n_envs: int = 8,
                  seed: int | None = None, max_episode_steps: int | None = None,
-                 obs_dtype=np.float32, **env_kwargs) -> ChainSB3VecEnv:
-    """An SB3 ``VecEnv`` of ``n_envs`` envs ``env_id`` stepped as one native batch.
+                 obs_dtype=np.float32, vec_env_cls: type | None = None,
+                 start_method: str | None = None, **env_kwargs) -> VecEnv:
+    """An SB3 ``VecEnv`` of ``n_envs`` envs ``env_id``: one native batch (default), or SB3's
+    ``vec_env_cls`` over single envs that every worker process can build.
 
     The counterpart of ``stable_baselines3.common.env_util.make_vec_env(env_id, n_envs, seed)``:
     with a ``seed``, the first ``reset()`` seeds env i with ``seed + i`` and the action space is
@@ -280,6 +365,14 @@ def make_vec_env(env_id: str = "particle_gym/ChainReach-v0", n_envs: int = 8,
         max_episode_steps: truncation length in steps; None: the registered value (200), as for
             ``gym.make``.
         obs_dtype: ``np.float32`` (default) or ``np.float64``; see the module docstring.
+        vec_env_cls: None (default): a :class:`ChainSB3VecEnv` over one native batch. SB3's
+            ``SubprocVecEnv`` or ``DummyVecEnv`` (or a subclass): that class over ``n_envs``
+            single envs ``gym.make("particle_gym:<env_id>")`` (see "Subprocesses" in the module
+            docstring), seeded alike (env i's first reset with ``seed + i``, its action space
+            with ``seed + i``, the VecEnv's with ``seed``); wrap it in ``VecMonitor`` as the
+            native one (no ``Monitor`` is added).
+        start_method: for ``SubprocVecEnv``: None (SB3's default: ``"forkserver"`` where
+            available, else ``"spawn"``) or one of ``multiprocessing.get_all_start_methods()``.
         **env_kwargs: the single env's arguments (``render_mode``, ``n_particles``, ...).
     """
     n_envs = check_int("n_envs", n_envs, 1)
@@ -288,6 +381,13 @@ def make_vec_env(env_id: str = "particle_gym/ChainReach-v0", n_envs: int = 8,
         seed = check_int("seed", seed, 0)
     if max_episode_steps is not None:
         env_kwargs["max_episode_steps"] = check_int("max_episode_steps", max_episode_steps, 1)
+    _check_vec_env_cls(vec_env_cls, start_method)
+    if vec_env_cls is not None:
+        env = _sb3_vec_env(env_id, n_envs, seed, obs_dtype, vec_env_cls, start_method, env_kwargs)
+        if seed is not None:
+            env.seed(seed)
+            env.action_space.seed(seed)
+        return env
     vector_env = gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="vector_entry_point",
                               autoreset_mode=AutoresetMode.SAME_STEP, **env_kwargs)
     env = ChainSB3VecEnv(vector_env, obs_dtype=obs_dtype)
@@ -297,4 +397,4 @@ def make_vec_env(env_id: str = "particle_gym/ChainReach-v0", n_envs: int = 8,
     return env
 
 
-__all__ = ["ChainSB3VecEnv", "make_vec_env"]
+__all__ = ["CastObservation", "ChainSB3VecEnv", "make_vec_env", "worker_env_id"]

@@ -11,6 +11,8 @@ any tolerance would hide a real mismatch). Rewards are float32 in both.
 from __future__ import annotations
 
 import importlib
+import multiprocessing
+import os
 import subprocess
 import sys
 
@@ -20,7 +22,7 @@ import pytest
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor, VecNormalize
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor, VecNormalize
 
 import particle_gym  # noqa: F401
 from particle_gym.sb3 import ChainSB3VecEnv, make_vec_env
@@ -277,3 +279,120 @@ def test_package_import_does_not_import_sb3():
     code = "import sys, particle_gym; print('stable_baselines3' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+# --- SB3's own VecEnv classes over single envs (vec_env_cls) ----------------------------------
+
+ROLLOUT_STEPS = 7
+
+
+def rollout(venv, seed_actions=0):
+    """reset, then ROLLOUT_STEPS random steps: [obs, (obs, rewards, dones, terminal obs), ...]."""
+    rng = np.random.default_rng(seed_actions)
+    out = [venv.reset()]
+    for _ in range(ROLLOUT_STEPS):
+        actions = rng.uniform(-1, 1, (venv.num_envs, *venv.action_space.shape))
+        obs, rew, done, info = venv.step(actions.astype(np.float32))
+        terminal = np.stack([i.get("terminal_observation", np.full_like(obs[0], np.nan))
+                             for i in info])
+        out += [obs, rew.astype(np.float32), done, terminal]
+    return out
+
+
+def assert_rollouts_equal(ours, ref):
+    assert len(ours) == len(ref)
+    for a, b in zip(ours, ref, strict=True):
+        np.testing.assert_array_equal(a, b, strict=True)
+
+
+@pytest.mark.parametrize("obs_dtype", [np.float32, np.float64])
+def test_dummy_vec_env_cls_matches_the_native_batch(obs_dtype):
+    # 4-step episodes: the 7 steps cross a time limit, so terminal observations are compared too
+    kwargs = dict(n_envs=3, seed=5, max_episode_steps=4, obs_dtype=obs_dtype, n_particles=3)
+    venv = make_vec_env(REACH, vec_env_cls=DummyVecEnv, **kwargs)
+    assert type(venv) is DummyVecEnv
+    assert venv.observation_space == make_vec_env(REACH, **kwargs).observation_space
+    assert venv.get_attr("spec")[0].id == "particle_gym/ChainReach-v0"
+    assert_rollouts_equal(rollout(venv), rollout(make_vec_env(REACH, **kwargs)))
+
+
+def test_vec_env_cls_bad_arguments_raise_in_the_calling_process():
+    with pytest.raises(ValueError, match="vec_env_cls"):
+        make_vec_env(REACH, n_envs=2, vec_env_cls=list)
+    with pytest.raises(ValueError, match="vec_env_cls"):
+        make_vec_env(REACH, n_envs=2, vec_env_cls=DummyVecEnv([lambda: gym.make(REACH)]))
+    with pytest.raises(ValueError, match="start_method"):
+        make_vec_env(REACH, n_envs=2, vec_env_cls=DummyVecEnv, start_method="spawn")
+    with pytest.raises(ValueError, match="start_method"):
+        make_vec_env(REACH, n_envs=2, start_method="spawn")
+    with pytest.raises(ValueError, match="start_method"):
+        make_vec_env(REACH, n_envs=2, vec_env_cls=SubprocVecEnv, start_method="threads")
+    # an env argument is checked here, before any worker starts
+    with pytest.raises(ValueError, match="n_particel"):
+        make_vec_env(REACH, n_envs=2, vec_env_cls=SubprocVecEnv, n_particel=3)
+
+
+# A training script that imports particle_gym only under ``if __name__ == "__main__":``. A spawn
+# or forkserver worker re-imports it without running that block, so the ids are not registered
+# in the workers unless they import the package themselves.
+SCRIPT = """
+import sys
+
+if __name__ == "__main__":
+    import numpy as np
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    import particle_gym  # noqa: F401
+    from particle_gym.sb3 import make_vec_env
+
+    start_method, which, out, tests_dir = sys.argv[1:5]
+    sys.path.insert(0, tests_dir)
+    from test_sb3 import rollout
+
+    if which == "ours":
+        venv = make_vec_env("particle_gym/ChainReach-v0", n_envs=2, seed=5, max_episode_steps=4,
+                            n_particles=3, vec_env_cls=SubprocVecEnv, start_method=start_method)
+    else:  # SB3's own make_vec_env, as a user would call it
+        from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
+
+        venv = sb3_make_vec_env("particle_gym/ChainReach-v0", n_envs=2, seed=5,
+                                vec_env_cls=SubprocVecEnv,
+                                vec_env_kwargs={"start_method": start_method})
+    assert type(venv) is SubprocVecEnv
+    frames = rollout(venv)
+    venv.close()
+    np.savez(out, *frames)
+"""
+
+
+def run_script(tmp_path, start_method, which):
+    script = tmp_path / "train_like.py"
+    script.write_text(SCRIPT)
+    out = tmp_path / f"{start_method}_{which}.npz"
+    tests_dir = os.path.dirname(os.path.abspath(__file__))
+    proc = subprocess.run([sys.executable, str(script), start_method, which, str(out), tests_dir],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    return proc, out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("start_method", ["spawn", "forkserver"])
+def test_subproc_vec_env_with_any_start_method_and_import_placement(tmp_path, start_method):
+    if start_method not in multiprocessing.get_all_start_methods():
+        pytest.skip(f"{start_method} is not available on this platform")
+    proc, out = run_script(tmp_path, start_method, "ours")
+    assert proc.returncode == 0, proc.stderr
+    with np.load(out) as data:
+        frames = [data[f"arr_{i}"] for i in range(len(data.files))]
+    # the workers' rollout equals the native batch's in this process
+    native = make_vec_env(REACH, n_envs=2, seed=5, max_episode_steps=4, n_particles=3)
+    assert_rollouts_equal(frames, rollout(native))
+
+
+@pytest.mark.slow
+def test_sb3_own_make_vec_env_fails_in_spawn_workers(tmp_path):
+    # the failure the test above guards against, under the same script: the workers do not
+    # know the id, the main process only sees the connection drop
+    proc, _ = run_script(tmp_path, "spawn", "sb3")
+    assert proc.returncode != 0
+    assert "NamespaceNotFound" in proc.stderr
