@@ -20,6 +20,10 @@ The whole env set-up is one line of the config::
 before it looks the id up, and ``"vector_entry_point"`` makes it build the native vector env of
 64 envs instead of RLlib's default ``SyncVectorEnv`` over 64 single envs.
 
+Each node should have a warm numba cache (``python -m particle_gym.compile`` in its image):
+with a cold one, the runners compile the kernels during their first ``sample()``, which can
+outlast RLlib's ``sample_timeout_s`` (60 s), so the first iterations may return no samples.
+
 RLlib takes an env runner whose env fails to build out of service and trains on with the others,
 saying so only in its log; this script stops instead (``particle_gym.rllib.check_env_runners``
 after the build and after every iteration).
@@ -89,8 +93,11 @@ def main(argv=None) -> None:
         start = time.perf_counter()
         for i in range(args.iterations):
             result = algo.train()
-            runners = result["env_runners"]
-            print(f"iter {i + 1:3d}  env steps {runners['num_env_steps_sampled_lifetime']:>9,.0f}  "
+            # no "env_runners" entry when no runner returned samples in time, e.g. while they
+            # compile the kernels on a node with a cold numba cache (docs/rllib.md)
+            runners = result.get("env_runners", {})
+            print(f"iter {i + 1:3d}  "
+                  f"env steps {runners.get('num_env_steps_sampled_lifetime', 0):>9,.0f}  "
                   f"return {runners.get('episode_return_mean', float('nan')):8.1f}  "
                   f"healthy runners {check_env_runners(algo)}  "
                   f"{time.perf_counter() - start:6.1f} s")
