@@ -1,0 +1,310 @@
+"""Pick, while running, the faster of two interchangeable steps: serial or threaded.
+
+The threaded batch kernels beat the serial ones on an idle machine and lose to them, by several
+times, when another process or another thread of this one holds a core. Which one is faster is
+a property of the moment, so :class:`AutoThreads` measures it instead of guessing: it wraps the
+serial and the threaded callable of the same batch step (they must give bitwise the same
+results, so that which one ran is invisible to the caller), times every call with a monotonic
+clock, and keeps calling the one that is faster now.
+
+Schedule (all times are wall-clock seconds of one call):
+
+1. **Start.** ``warmup`` calls of each path whose times are not used (a first call binds or
+   compiles a kernel and wakes threads), then ``probes`` calls of each, interleaved
+   (serial, threaded, serial, ...) so that a change of load touches both. The path with the
+   smaller median time becomes the *current* path.
+2. **Run.** Every call runs the current path and is timed; ``t_current`` is the median of its
+   last ``window`` calls.
+3. **Re-probe.** A round of ``warmup + probes`` calls of the other path, interleaved with
+   ``probes`` calls of the current one, compared by median. The round is started when the time
+   it is expected to lose, ``(warmup + probes) * max(0, t_other - t_current)`` with ``t_other``
+   the other path's median in its last round, is covered by a budget that grows by
+   ``overhead`` times the time of every call and shrinks by the time each round actually lost
+   (the other path's calls minus as many calls of the current one at its median in the
+   round). So rounds are rare while the other path is much slower (threads on a loaded
+   machine: every few seconds), frequent while the two are close, and come at once when the
+   current path slows down to the other's last time (load arrived); over a run the probes
+   cost at most about ``overhead`` of the time (plus the misjudged part of one round).
+   After a round the other path takes over if its median is below
+   ``(1 - margin) * `` the current one's.
+
+**Fork.** GNU OpenMP (numba's ``omp`` layer, its default on Linux when no TBB is found) does
+not survive ``fork()``: a forked child of a process that has started the layer is killed with
+SIGTERM the moment it runs a parallel kernel, and a child of that child hangs. On fork this
+module asks numba (if imported, without importing it) whether its threading layer was started
+and which one it is; in a child of a process whose ``omp`` (or unknown) layer was started,
+:func:`threads_unsafe_after_fork` is True and every :class:`AutoThreads`, those inherited and
+those made later, runs serially only (``reason`` says why).
+
+The module needs neither numba nor numpy; its clock can be injected for tests.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import sys
+import time
+import weakref
+from collections import deque
+from collections.abc import Callable
+
+SERIAL = "serial"
+THREADED = "threaded"
+_PATHS = (SERIAL, THREADED)
+
+# numba threading layers that survive fork() in the child (measured with numba 0.68.1; see
+# docs): workqueue and tbb do, GNU OpenMP ("omp") kills or hangs the child.
+FORK_SAFE_LAYERS = frozenset({"tbb", "workqueue"})
+
+# --- fork ----------------------------------------------------------------------------------
+
+_unsafe_after_fork = False  # set in a forked child whose parent had started an unsafe layer
+_pending_unsafe = False  # the parent's verdict, taken just before fork()
+_instances: weakref.WeakSet[AutoThreads] = weakref.WeakSet()
+
+
+def _numba_threads_started() -> tuple[bool, str | None]:
+    """(started, layer name) of numba's threading layer in this process, without importing
+    numba: a process that has not imported numba's parallel module has no threads. Reads two
+    private module globals of numba (``_is_initialized``, ``_threading_layer``); if they are
+    missing (another numba version), the layer counts as started and unknown."""
+    parallel = sys.modules.get("numba.np.ufunc.parallel")
+    if parallel is None:
+        return False, None
+    started = bool(getattr(parallel, "_is_initialized", True))
+    layer = getattr(parallel, "_threading_layer", None)
+    return started, layer if isinstance(layer, str) else None
+
+
+def _threads_unsafe_to_inherit() -> bool:
+    """True if a child forked now could not run threads: an unsafe layer has been started here,
+    or this process is itself such a child (the layer's state is inherited by its children)."""
+    if _unsafe_after_fork:
+        return True
+    started, layer = _numba_threads_started()
+    return started and layer not in FORK_SAFE_LAYERS
+
+
+def _before_fork() -> None:
+    global _pending_unsafe
+    _pending_unsafe = _threads_unsafe_to_inherit()
+
+
+def _after_fork_in_child() -> None:
+    global _unsafe_after_fork
+    if _pending_unsafe:
+        _unsafe_after_fork = True
+        for chooser in list(_instances):
+            chooser._pin_serial("forked from a process running threads that do not survive fork")
+
+
+if hasattr(os, "register_at_fork"):  # POSIX
+    os.register_at_fork(before=_before_fork, after_in_child=_after_fork_in_child)
+
+
+def threads_unsafe_after_fork() -> bool:
+    """True in a process forked (at any depth) from one that had started numba's threading
+    layer with a layer that does not survive fork (``omp``, or one this module cannot name):
+    a parallel kernel run here would kill (direct child) or hang (grandchild) the process."""
+    return _unsafe_after_fork
+
+
+# --- the chooser ----------------------------------------------------------------------------
+
+
+class AutoThreads:
+    """Calls whichever of ``serial`` and ``threaded`` is faster now; see the module docstring.
+
+    Args:
+        serial, threaded: callables with the same signature and bitwise the same effect and
+            result; ``chooser(*args, **kwargs)`` forwards to one of them and returns its result.
+        probes: timed calls of each path per comparison, >= 1 (medians are compared).
+        warmup: untimed calls of a path before its probes, >= 0 (also in every re-probe).
+        overhead: fraction of the running time the re-probes may cost, in (0, 1).
+        margin: relative lead, in [0, 1), the other path needs in a re-probe to take over.
+        window: recent calls of the current path whose median is its time, >= 1.
+        min_interval: calls of the current path between two rounds, >= 1.
+        clock: seconds, monotonic (``time.perf_counter``; inject a fake one in tests).
+        allow_threads: False pins the serial path from the start (as after an unsafe fork).
+
+    Attributes read for reporting: :attr:`current`, :attr:`reason`, :meth:`rates`,
+    :meth:`stats`.
+    """
+
+    def __init__(self, serial: Callable, threaded: Callable, *, probes: int = 3,
+                 warmup: int = 1, overhead: float = 0.02, margin: float = 0.03,
+                 window: int = 5, min_interval: int = 16,
+                 clock: Callable[[], float] = time.perf_counter, allow_threads: bool = True):
+        for name, fn in (("serial", serial), ("threaded", threaded)):
+            if not callable(fn):
+                raise ValueError(f"{name} must be callable, got {fn!r}")
+        _check_int("probes", probes, 1)
+        _check_int("warmup", warmup, 0)
+        _check_int("window", window, 1)
+        _check_int("min_interval", min_interval, 1)
+        if not 0.0 < overhead < 1.0:
+            raise ValueError(f"overhead must be in (0, 1), got {overhead!r}")
+        if not 0.0 <= margin < 1.0:
+            raise ValueError(f"margin must be in [0, 1), got {margin!r}")
+        self._fns = {SERIAL: serial, THREADED: threaded}
+        self.probes, self.warmup, self.overhead, self.margin = probes, warmup, overhead, margin
+        self.window, self.min_interval = window, min_interval
+        self._clock = clock
+        self.current = SERIAL  # the path run outside probe rounds
+        self.reason = "probing"
+        self._pinned = False
+        self._recent: deque[float] = deque(maxlen=window)  # the current path's last call times
+        self._median = {SERIAL: None, THREADED: None}  # each path's median in its last round
+        self._plan: deque[tuple[str, bool]] = deque()  # (path, timed) calls of the round on
+        self._round: dict[str, list[float]] = {SERIAL: [], THREADED: []}
+        self._round_warmup_s = 0.0  # s of the other path's untimed calls in this round
+        self._first_round = True
+        self._budget = 0.0  # s of probing the budget allows now (negative: overspent)
+        self._since_round = 0  # calls of the current path since the last round
+        self._next_check = min_interval
+        self._calls = {SERIAL: 0, THREADED: 0}
+        self._seconds = {SERIAL: 0.0, THREADED: 0.0}
+        self._rounds = self._switches = 0
+        self._lost = 0.0  # s the rounds cost against running the winner
+        if not allow_threads or _unsafe_after_fork:
+            self._pin_serial("threads disabled" if not allow_threads else
+                             "forked from a process running threads that do not survive fork")
+        else:
+            self._start_round(first=True)
+        _instances.add(self)
+
+    # --- calling -------------------------------------------------------------------------
+
+    def __call__(self, *args, **kwargs):
+        if self._plan:
+            return self._probe_call(args, kwargs)
+        path = self.current
+        clock = self._clock
+        start = clock()
+        result = self._fns[path](*args, **kwargs)
+        elapsed = clock() - start
+        self._calls[path] += 1
+        self._seconds[path] += elapsed
+        if not self._pinned:
+            self._recent.append(elapsed)
+            self._budget += self.overhead * elapsed
+            self._since_round += 1
+            if self._since_round >= self._next_check:
+                self._consider_round()
+        return result
+
+    def _probe_call(self, args, kwargs):
+        path, timed = self._plan.popleft()
+        start = self._clock()
+        result = self._fns[path](*args, **kwargs)
+        elapsed = self._clock() - start
+        self._account(path, elapsed)
+        if not self._first_round:
+            self._budget += self.overhead * elapsed
+        if timed:
+            self._round[path].append(elapsed)
+        elif not self._first_round and path != self.current:
+            self._round_warmup_s += elapsed
+        if not self._plan:
+            self._finish_round()
+        return result
+
+    def _account(self, path: str, elapsed: float) -> None:
+        self._calls[path] += 1
+        self._seconds[path] += elapsed
+
+    # --- rounds --------------------------------------------------------------------------
+
+    def _start_round(self, first: bool = False) -> None:
+        """Queue a round: warm-ups of the path(s) probed, then interleaved timed calls."""
+        self._first_round = first
+        self._round = {SERIAL: [], THREADED: []}
+        self._round_warmup_s = 0.0
+        if first:
+            order = list(_PATHS)
+            self._plan.extend((p, False) for p in order for _ in range(self.warmup))
+        else:
+            other = self._other()
+            order = [other, self.current]
+            self._plan.extend((other, False) for _ in range(self.warmup))
+            self._rounds += 1
+        for _ in range(self.probes):
+            self._plan.extend((p, True) for p in order)
+
+    def _finish_round(self) -> None:
+        med = {p: statistics.median(self._round[p]) for p in _PATHS}
+        self._median.update(med)
+        if self._first_round:
+            self.current = SERIAL if med[SERIAL] <= med[THREADED] else THREADED
+            self.reason = "faster in the first probes"
+        else:
+            other = self._other()
+            # what the round cost against running the current path throughout
+            lost = (sum(self._round[other]) + self._round_warmup_s
+                    - (self.probes + self.warmup) * med[self.current])
+            if med[other] < (1.0 - self.margin) * med[self.current]:
+                self.current = other
+                self._switches += 1
+                self.reason = "faster in a re-probe"
+            lost = max(lost, 0.0)
+            self._lost += lost
+            self._budget = min(self._budget - lost, 0.0)
+        self._recent.clear()
+        self._recent.append(med[self.current])
+        self._since_round = 0
+        self._next_check = self.min_interval
+
+    def _consider_round(self) -> None:
+        """Start a round if the budget covers what it is expected to lose; else look again in
+        a few calls (the median below is the only cost of looking)."""
+        recent = sorted(self._recent)
+        t_current = recent[len(recent) // 2]  # the median for an odd window (the default)
+        t_other = self._median[self._other()]
+        expected = (self.warmup + self.probes) * max(0.0, t_other - t_current)
+        if self._budget >= expected:
+            self._start_round()
+        else:
+            self._next_check = self._since_round + self.window
+
+    def _other(self) -> str:
+        return THREADED if self.current == SERIAL else SERIAL
+
+    def _pin_serial(self, reason: str) -> None:
+        self._pinned = True
+        self._plan.clear()
+        self.current = SERIAL
+        self.reason = reason
+
+    # --- reporting -----------------------------------------------------------------------
+
+    @property
+    def probing(self) -> bool:
+        """True while a round of probes is under way (the next call may run either path)."""
+        return bool(self._plan)
+
+    def rates(self) -> dict[str, float | None]:
+        """Calls per second of each path: the current one's recent median call, the other's
+        median in its last round (None before it has been timed)."""
+        times = dict(self._median)
+        if self._recent and not self._pinned:
+            times[self.current] = statistics.median(self._recent)
+        return {p: (1.0 / t if t else None) for p, t in times.items()}
+
+    def stats(self) -> dict:
+        """Counters for reports: calls and seconds per path, re-probe rounds, switches, and
+        ``lost_s`` / ``lost_fraction`` (of all the calls' time): what the re-probes cost against
+        running the path that was current throughout each round, measured by the round's
+        medians (a round whose other path won costs nothing; the first round is not counted)."""
+        total = self._seconds[SERIAL] + self._seconds[THREADED]
+        return {
+            "current": self.current, "reason": self.reason,
+            "calls": dict(self._calls), "seconds": dict(self._seconds),
+            "rounds": self._rounds, "switches": self._switches,
+            "lost_s": self._lost, "lost_fraction": self._lost / total if total else 0.0,
+        }
+
+
+def _check_int(name: str, value, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
