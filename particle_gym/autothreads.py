@@ -9,24 +9,27 @@ clock, and keeps calling the one that is faster now.
 
 Schedule (all times are wall-clock seconds of one call):
 
-1. **Start.** ``warmup`` calls of each path whose times are not used (a first call binds or
-   compiles a kernel and wakes threads), then ``probes`` calls of each, interleaved
-   (serial, threaded, serial, ...) so that a change of load touches both. The path with the
-   smaller median time becomes the *current* path.
+1. **Start.** A *round*: ``warmup`` calls of the threaded path whose times are not used (a
+   first call binds or compiles a kernel and wakes threads), ``probes`` timed calls of it, then
+   the same for the serial path (its warm-up also absorbs what the threaded call leaves behind:
+   OpenMP workers spin for a while after a parallel region, taking a core from the next serial
+   call). Serial is the starting *current* path; the other path takes over if the median of its
+   probes is below ``1 - margin`` times the current path's (``1 - threaded_margin`` when the
+   other path is the threaded one: threads win by up to the thread count on an idle machine and
+   lose by more than that under load, and their times scatter more, so they must show a clear
+   lead).
 2. **Run.** Every call runs the current path and is timed; ``t_current`` is the median of its
    last ``window`` calls.
-3. **Re-probe.** A round of ``warmup + probes`` calls of the other path, interleaved with
-   ``probes`` calls of the current one, compared by median. The round is started when the time
-   it is expected to lose, ``(warmup + probes) * max(0, t_other - t_current)`` with ``t_other``
-   the other path's median in its last round, is covered by a budget that grows by
-   ``overhead`` times the time of every call and shrinks by the time each round actually lost
-   (the other path's calls minus as many calls of the current one at its median in the
-   round). So rounds are rare while the other path is much slower (threads on a loaded
-   machine: every few seconds), frequent while the two are close, and come at once when the
-   current path slows down to the other's last time (load arrived); over a run the probes
-   cost at most about ``overhead`` of the time (plus the misjudged part of one round).
-   After a round the other path takes over if its median is below
-   ``(1 - margin) * `` the current one's.
+3. **Re-probe.** A round again, the other path first, the same rule. A round is started when
+   the time it is expected to lose,
+   ``(warmup + probes) * max(0, t_other - t_current)`` with ``t_other`` the other path's
+   median in its last round, is covered by a budget that grows by ``overhead`` times the time
+   of every call and shrinks by the time each round actually lost (its other-path calls minus
+   as many calls of the current path at its median in the round). So rounds are rare while
+   the other path is much slower (threads on a loaded machine: every few seconds), frequent
+   while the two are close, and come at once when the current path slows down to the other's
+   last time (load arrived); over a run the probes cost at most about ``overhead`` of the time
+   (plus the misjudged part of one round).
 
 **Fork.** GNU OpenMP (numba's ``omp`` layer, its default on Linux when no TBB is found) does
 not survive ``fork()``: a forked child of a process that has started the layer is killed with
@@ -119,10 +122,11 @@ class AutoThreads:
     Args:
         serial, threaded: callables with the same signature and bitwise the same effect and
             result; ``chooser(*args, **kwargs)`` forwards to one of them and returns its result.
-        probes: timed calls of each path per comparison, >= 1 (medians are compared).
-        warmup: untimed calls of a path before its probes, >= 0 (also in every re-probe).
+        probes: timed calls of each path per round, >= 1.
+        warmup: untimed calls of each path before its probes in a round, >= 0.
         overhead: fraction of the running time the re-probes may cost, in (0, 1).
-        margin: relative lead, in [0, 1), the other path needs in a re-probe to take over.
+        margin: relative lead, in [0, 1), the serial path needs to take over from threads.
+        threaded_margin: relative lead, in [0, 1), the threaded path needs to take over.
         window: recent calls of the current path whose median is its time, >= 1.
         min_interval: calls of the current path between two rounds, >= 1.
         clock: seconds, monotonic (``time.perf_counter``; inject a fake one in tests).
@@ -132,9 +136,9 @@ class AutoThreads:
     :meth:`stats`.
     """
 
-    def __init__(self, serial: Callable, threaded: Callable, *, probes: int = 3,
+    def __init__(self, serial: Callable, threaded: Callable, *, probes: int = 5,
                  warmup: int = 1, overhead: float = 0.02, margin: float = 0.03,
-                 window: int = 5, min_interval: int = 16,
+                 threaded_margin: float = 0.10, window: int = 5, min_interval: int = 16,
                  clock: Callable[[], float] = time.perf_counter, allow_threads: bool = True):
         for name, fn in (("serial", serial), ("threaded", threaded)):
             if not callable(fn):
@@ -145,10 +149,12 @@ class AutoThreads:
         _check_int("min_interval", min_interval, 1)
         if not 0.0 < overhead < 1.0:
             raise ValueError(f"overhead must be in (0, 1), got {overhead!r}")
-        if not 0.0 <= margin < 1.0:
-            raise ValueError(f"margin must be in [0, 1), got {margin!r}")
+        for name, value in (("margin", margin), ("threaded_margin", threaded_margin)):
+            if not 0.0 <= value < 1.0:
+                raise ValueError(f"{name} must be in [0, 1), got {value!r}")
         self._fns = {SERIAL: serial, THREADED: threaded}
-        self.probes, self.warmup, self.overhead, self.margin = probes, warmup, overhead, margin
+        self.probes, self.warmup, self.overhead = probes, warmup, overhead
+        self.margin, self.threaded_margin = margin, threaded_margin
         self.window, self.min_interval = window, min_interval
         self._clock = clock
         self.current = SERIAL  # the path run outside probe rounds
@@ -217,39 +223,38 @@ class AutoThreads:
     # --- rounds --------------------------------------------------------------------------
 
     def _start_round(self, first: bool = False) -> None:
-        """Queue a round: warm-ups of the path(s) probed, then interleaved timed calls."""
+        """Queue a round: the other path's warm-ups and probes, then the current path's."""
         self._first_round = first
         self._round = {SERIAL: [], THREADED: []}
         self._round_warmup_s = 0.0
-        if first:
-            order = list(_PATHS)
-            self._plan.extend((p, False) for p in order for _ in range(self.warmup))
-        else:
-            other = self._other()
-            order = [other, self.current]
-            self._plan.extend((other, False) for _ in range(self.warmup))
+        for path in (self._other(), self.current):
+            self._plan.extend((path, False) for _ in range(self.warmup))
+            self._plan.extend((path, True) for _ in range(self.probes))
+        if not first:
             self._rounds += 1
-        for _ in range(self.probes):
-            self._plan.extend((p, True) for p in order)
 
     def _finish_round(self) -> None:
+        current, other = self.current, self._other()
         med = {p: statistics.median(self._round[p]) for p in _PATHS}
         self._median.update(med)
-        if self._first_round:
-            self.current = SERIAL if med[SERIAL] <= med[THREADED] else THREADED
-            self.reason = "faster in the first probes"
-        else:
-            other = self._other()
+        ratio = _ratio(med[other], med[current])
+        lead = self.threaded_margin if other == THREADED else self.margin
+        take_over = ratio < 1.0 - lead
+        if not self._first_round:
             # what the round cost against running the current path throughout
-            lost = (sum(self._round[other]) + self._round_warmup_s
-                    - (self.probes + self.warmup) * med[self.current])
-            if med[other] < (1.0 - self.margin) * med[self.current]:
-                self.current = other
-                self._switches += 1
-                self.reason = "faster in a re-probe"
-            lost = max(lost, 0.0)
+            lost = max(0.0, sum(self._round[other]) + self._round_warmup_s
+                       - (self.probes + self.warmup) * med[current])
             self._lost += lost
             self._budget = min(self._budget - lost, 0.0)
+        if take_over:
+            self.current = other
+            if not self._first_round:
+                self._switches += 1
+        if self._first_round:
+            self.reason = ("threads clearly faster in the first probes" if take_over else
+                           "threads not clearly faster in the first probes")
+        elif take_over:
+            self.reason = "faster in a re-probe"
         self._recent.clear()
         self._recent.append(med[self.current])
         self._since_round = 0
@@ -303,6 +308,13 @@ class AutoThreads:
             "rounds": self._rounds, "switches": self._switches,
             "lost_s": self._lost, "lost_fraction": self._lost / total if total else 0.0,
         }
+
+
+def _ratio(a: float, b: float) -> float:
+    """a / b for call times (b = 0 only with a coarse clock: then equal times compare as 1)."""
+    if b > 0.0:
+        return a / b
+    return 1.0 if a <= 0.0 else float("inf")
 
 
 def _check_int(name: str, value, low: int) -> None:

@@ -47,14 +47,19 @@ def run_calls(chooser, n):
         assert chooser(i, scale=3) == 6 * i
 
 
+def finish_first_round(chooser):
+    while chooser.probing:
+        chooser(0)
+
+
 @pytest.mark.parametrize(("serial", "threaded", "winner"), [(1.0, 0.5, THREADED),
                                                            (1.0, 3.0, SERIAL)])
 def test_first_round_picks_the_faster_path(serial, threaded, winner):
     fake = FakeSteps(serial, threaded)
     chooser = fake.chooser(probes=3, warmup=1)
     assert chooser.probing
-    run_calls(chooser, 8)  # 1 + 1 warm-ups, then 3 interleaved pairs
-    assert fake.ran == [SERIAL, THREADED] + [SERIAL, THREADED] * 3
+    run_calls(chooser, 8)  # threaded: 1 warm-up + 3 probes, then serial alike
+    assert fake.ran == [THREADED] * 4 + [SERIAL] * 4
     assert not chooser.probing
     assert chooser.current == winner
     rates = chooser.rates()
@@ -62,6 +67,46 @@ def test_first_round_picks_the_faster_path(serial, threaded, winner):
     assert rates[THREADED] == pytest.approx(1 / threaded)
     run_calls(chooser, 500)
     assert fake.ran[8:].count(winner) > 0.95 * 500
+
+
+@pytest.mark.parametrize(("threaded", "winner"), [(0.95, SERIAL), (0.85, THREADED)])
+def test_threads_need_a_clear_lead(threaded, winner):
+    """threaded_margin = 0.10: 5 % faster threads are not worth their risk, 15 % are."""
+    fake = FakeSteps(1.0, threaded)
+    chooser = fake.chooser(threaded_margin=0.10)
+    finish_first_round(chooser)
+    assert chooser.current == winner
+
+
+def test_serial_takes_over_on_a_small_lead():
+    fake = FakeSteps(1.0, 0.5)
+    chooser = fake.chooser(margin=0.03)
+    finish_first_round(chooser)
+    assert chooser.current == THREADED
+    fake.cost[THREADED] = 1.05  # serial now 5 % faster
+    run_calls(chooser, 200)
+    assert chooser.current == SERIAL
+
+
+def test_warmup_absorbs_what_threads_leave_behind():
+    """A serial call right after a threaded one costs double (OpenMP workers still spinning):
+    the serial probes run in a block after a warm-up, so serial, the faster, is kept."""
+    fake = FakeSteps(1.0, 1.2)
+    step = fake.step(SERIAL)
+
+    def serial_after_threads(x, scale=1):
+        if fake.ran and fake.ran[-1] == THREADED:
+            fake.now += fake.cost[SERIAL]  # the penalty: one more call's time
+        return step(x, scale)
+
+    chooser = AutoThreads(serial_after_threads, fake.step(THREADED), clock=fake.clock)
+    finish_first_round(chooser)
+    assert chooser.current == SERIAL  # interleaved pairs would have seen serial at 2.0
+    start, n = fake.now, 2000
+    run_calls(chooser, n)
+    assert chooser.current == SERIAL
+    # re-probes (2 % budget) and the penalty after each stay a few % over serial throughout
+    assert fake.now - start <= 1.05 * n
 
 
 def test_arguments_and_results_are_forwarded():
@@ -75,7 +120,7 @@ def test_overhead_bound_when_threads_are_much_slower():
     """Threads 6x slower (a loaded machine): the re-probes cost at most ~overhead of the run."""
     fake = FakeSteps(1.0, 6.0)
     chooser = fake.chooser(overhead=0.02)
-    run_calls(chooser, 8)
+    finish_first_round(chooser)
     start = fake.now
     n = 20000
     run_calls(chooser, n)
@@ -93,7 +138,7 @@ def test_overhead_bound_with_noise():
                      jitter=lambda: float(rng.lognormal(0, 0.1)) * (10 if rng.random() < 0.02
                                                                     else 1))
     chooser = fake.chooser(overhead=0.02)
-    run_calls(chooser, 8)
+    finish_first_round(chooser)
     n = 20000
     ran_before = len(fake.ran)
     run_calls(chooser, n)
@@ -114,7 +159,7 @@ def test_switches_to_serial_soon_after_threads_slow_down():
         if chooser.current == SERIAL:
             break
     assert chooser.current == SERIAL, chooser.stats()
-    assert i < 16 + 5 + 7  # a check interval, a window to notice, a round
+    assert i < 16 + 5 + 11  # a check interval, a window to notice, a round
     assert chooser.stats()["switches"] == 1
 
 
@@ -128,8 +173,9 @@ def test_switches_back_when_threads_recover():
     while chooser.current == SERIAL and fake.now - t0 < 10000:
         chooser(0)
     assert chooser.current == THREADED
-    # the wait is what a round is expected to lose (4 calls x 3 units) over the budget rate
-    assert fake.now - t0 <= 4 * 3.0 / 0.02 + 100
+    # the wait is what a round is expected to lose (6 calls x 3 units) over the budget rate
+    assert chooser.warmup + chooser.probes == 6
+    assert fake.now - t0 <= 6 * 3.0 / 0.02 + 100
 
 
 def test_no_flapping_between_equal_paths():
