@@ -11,13 +11,13 @@ Schedule (all times are wall-clock seconds of one call):
 
 1. **Start.** A *round*: ``warmup`` calls of the threaded path whose times are not used (a
    first call binds or compiles a kernel and wakes threads), ``probes`` timed calls of it, then
-   the same for the serial path (its warm-up also absorbs what the threaded call leaves behind:
-   OpenMP workers spin for a while after a parallel region, taking a core from the next serial
-   call). Serial is the starting *current* path; the other path takes over if the median of its
-   probes is below ``1 - margin`` times the current path's (``1 - threaded_margin`` when the
-   other path is the threaded one: threads win by up to the thread count on an idle machine and
-   lose by more than that under load, and their times scatter more, so they must show a clear
-   lead).
+   the same for the serial path (its warm-up also keeps out of the probes what a threaded call
+   may leave behind: OpenMP workers spin for a while after a parallel region, which can take a
+   core from the next serial call). Serial is the starting *current* path; the other path
+   takes over if the median of its probes is below ``1 - margin`` times the current path's
+   (``1 - threaded_margin`` when the other path is the threaded one: threads win by up to the
+   thread count on an idle machine and lose by more than that under load, and their times
+   scatter more, so they must show a clear lead).
 2. **Run.** Every call runs the current path and is timed; ``t_current`` is the median of its
    last ``window`` calls.
 3. **Re-probe.** A round again, the other path first, the same rule. A round is started when
@@ -56,8 +56,9 @@ SERIAL = "serial"
 THREADED = "threaded"
 _PATHS = (SERIAL, THREADED)
 
-# numba threading layers that survive fork() in the child (measured with numba 0.68.1; see
-# docs): workqueue and tbb do, GNU OpenMP ("omp") kills or hangs the child.
+# numba threading layers whose parallel kernels run in a forked child (measured with numba
+# 0.68.1, tests/test_threads_fork.py): workqueue and tbb do; GNU OpenMP ("omp") kills the child
+# (SIGTERM) or, a fork deeper, hangs it.
 FORK_SAFE_LAYERS = frozenset({"tbb", "workqueue"})
 
 # --- fork ----------------------------------------------------------------------------------
