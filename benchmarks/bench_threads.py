@@ -39,6 +39,7 @@ process; ``tbb`` is found through ``LD_LIBRARY_PATH``
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import statistics
@@ -206,6 +207,11 @@ def main(argv=None) -> int:
     if args.worker:
         worker(args)
         return 0
+    if importlib.util.find_spec("torch") is None:
+        skipped = [c for c in args.conditions if c.startswith("torch")]
+        args.conditions = [c for c in args.conditions if not c.startswith("torch")]
+        if skipped:
+            print(f"  torch is not installed: conditions {skipped} skipped", file=sys.stderr)
 
     print("# bench_threads: batch threads under load (serial / threaded / auto)")
     print(machine_header(("numpy", "numba", "gymnasium", "torch", "tbb")))
