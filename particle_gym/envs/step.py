@@ -115,16 +115,6 @@ def wind_work(winds, t0, t1, x, x_before):
 
 
 @kernel(**LANE_FLAGS)
-def apply_action(e, config, buffers, control, d):
-    """Env e's control forces from its action: max_force * clip(action, -1, 1)."""
-    for j in range(config.actuated.shape[0]):
-        for k in range(d):
-            a = min(1.0, max(-1.0, buffers.action[e, j * d + k]))
-            buffers.clipped[e, j * d + k] = a
-            control[e, config.actuated[j], k] = config.max_force * a
-
-
-@kernel(**LANE_FLAGS)
 def guard(model, state, config, buffers, e, t_end):
     """The divergence guard of env e after its physics (see the module docstring): returns
     whether it is healthy, updating its energy budget and energy."""
@@ -148,59 +138,56 @@ def guard(model, state, config, buffers, e, t_end):
     return True
 
 
-@kernel(**LANE_FLAGS)
-def step_block(model, state, config, buffers, work, block, method, width, dim):
-    """The envs of block ``block`` in :func:`env_step`."""
-    method = literally(method)
-    width = literally(width)
-    d = literally(dim)
-    x, v = state.x, state.v
-    num_envs, n = x.shape[0], x.shape[1]
-    first = (work.first_block + block) * width
-    last = min(first + width, num_envs)
-    for e in range(first, last):
-        apply_action(e, config, buffers, state.control, d)
-        for i in range(n):
-            for k in range(d):
-                buffers.x_before[e, i, k] = x[e, i, k]
-                buffers.v_before[e, i, k] = v[e, i, k]
-    advance_block(model, state, config.stepping, work, block, method, width, d)
-    for e in range(first, last):
-        t_end = work.lanes.t[block, e - first]
-        buffers.contacts[e] = work.lanes.contacts[block, e - first]
-        healthy = guard(model, state, config, buffers, e, t_end)
-        if healthy:
-            state.t[e] = t_end
-            for i in range(n):
-                for k in range(d):
-                    if abs(v[e, i, k]) < VELOCITY_FLUSH:
-                        v[e, i, k] = 0.0
-        else:
-            # never hand a non-finite or runaway state to the user: restore the step's start
-            for i in range(n):
-                for k in range(d):
-                    x[e, i, k] = buffers.x_before[e, i, k]
-                    v[e, i, k] = buffers.v_before[e, i, k]
-            buffers.contacts[e] = 0  # the rolled-back step had no impacts
-            energy(model, x[e], v[e], buffers.energy[e])
-        buffers.diverged[e] = not healthy
-
-
-@kernel(entry=True, nogil=True)
+@kernel(entry=True, nogil=True, **LANE_FLAGS)
 def env_step(model, state, config, buffers, work, method, width, dim):
     """Step the envs of the blocks of ``work`` (``Work.split`` parts run on threads: it releases
     the GIL).
 
     Returns False, having changed nothing, if an entry of ``buffers.action`` is not finite; else
     True, with the results in ``buffers`` and the new state in ``state``. ``method`` (the
-    integrator's code), ``width`` (the lanes of ``work``) and ``dim`` are compiled in.
+    integrator's code), ``width`` (the lanes of ``work``) and ``dim`` are compiled in. (One
+    function, not a loop calling a per-block one: each level of compiled call costs about a
+    second of the first compile, see docs/benchmarks.md.)
     """
     method = literally(method)
     width = literally(width)
-    dim = literally(dim)
+    d = literally(dim)
     if not all_finite(buffers.action):
         return False
+    x, v, control = state.x, state.v, state.control
+    num_envs, n = x.shape[0], x.shape[1]
     for block in range(work.lanes.t.shape[0]):
-        step_block(model, state, config, buffers, work, block, method, width, dim)
+        first = (work.first_block + block) * width
+        last = min(first + width, num_envs)
+        for e in range(first, last):
+            # control force on each actuated particle: max_force * clip(action, -1, 1)
+            for j in range(config.actuated.shape[0]):
+                for k in range(d):
+                    a = min(1.0, max(-1.0, buffers.action[e, j * d + k]))
+                    buffers.clipped[e, j * d + k] = a
+                    control[e, config.actuated[j], k] = config.max_force * a
+            for i in range(n):
+                for k in range(d):
+                    buffers.x_before[e, i, k] = x[e, i, k]
+                    buffers.v_before[e, i, k] = v[e, i, k]
+        advance_block(model, state, config.stepping, work, block, method, width, d)
+        for e in range(first, last):
+            t_end = work.lanes.t[block, e - first]
+            buffers.contacts[e] = work.lanes.contacts[block, e - first]
+            healthy = guard(model, state, config, buffers, e, t_end)
+            if healthy:
+                state.t[e] = t_end
+                for i in range(n):
+                    for k in range(d):
+                        if abs(v[e, i, k]) < VELOCITY_FLUSH:
+                            v[e, i, k] = 0.0
+            else:
+                # never hand a non-finite or runaway state to the user: restore the step's start
+                for i in range(n):
+                    for k in range(d):
+                        x[e, i, k] = buffers.x_before[e, i, k]
+                        v[e, i, k] = buffers.v_before[e, i, k]
+                buffers.contacts[e] = 0  # the rolled-back step had no impacts
+                energy(model, x[e], v[e], buffers.energy[e])
+            buffers.diverged[e] = not healthy
     return True
-

@@ -13,8 +13,8 @@ system the position part of the derivative is the velocity itself, so only ``a =
 returned; the integrators read ``dx/dt = v`` from their stage velocities.
 
 A force type is a bundle of the model (``model.py``), an ``add_<force>`` function here, and one
-line in :func:`forces`; conservative forces also add their potential energy to
-:func:`potential_energy`, and the implicit solver adds their Jacobian (``implicit.py``).
+line in :func:`accelerations`; conservative forces also add their potential energy to
+:func:`energy`, and the implicit solver adds their Jacobian (``implicit.py``).
 """
 
 from __future__ import annotations
@@ -126,49 +126,37 @@ def add_winds(winds, t, f, tmp, width, dim):
 
 
 @kernel(**LANE_FLAGS)
-def forces(model, x, v, t, ctrl, f, tmp, width, dim):
-    """Clear ``f`` and add every force object's contribution at state (x, v, t), lane by lane.
+def accelerations(model, x, v, t, ctrl, f, a, tmp, width, dim):
+    """Derivative evaluation for a block (the handout's derivEval): clear the force accumulators
+    ``f``, let every force object add its contribution at state (x, v, t), gather ``a = f/m``.
 
     The control force ``ctrl`` (N, held constant over a step) is the first contribution; the
     model's force bundles follow (a bundle the model does not have compiles to nothing).
+    Outputs ``f`` (N) and ``a`` (m/s^2), both (n, d, W).
     """
     width = literally(width)
     dim = literally(dim)
-    for i in range(x.shape[0]):
+    n = x.shape[0]
+    # 1. clear the accumulators; the control force is the first contribution
+    for i in range(n):
         for k in range(dim):
             for lane in range(width):
                 f[i, k, lane] = ctrl[i, k, lane]
+    # 2. every force object adds its contribution
     add_gravity(model.gravity, model.particles, f, width, dim)
     add_drag(model.drag, v, f, width, dim)
     add_springs(model.springs, x, v, f, width, dim)
     add_attractors(model.attractors, model.particles, x, f, tmp, width, dim)
     add_winds(model.winds, t, f, tmp, width, dim)
-
-
-@kernel(**LANE_FLAGS)
-def accelerations(model, x, v, t, ctrl, f, a, tmp, width, dim):
-    """Derivative evaluation for a block: fill ``f`` (forces, N) and ``a = f/m`` (m/s^2)."""
-    width = literally(width)
-    dim = literally(dim)
-    forces(model, x, v, t, ctrl, f, tmp, width, dim)
+    # 3. gather: dv/dt = f/m (dx/dt = v needs no copy)
     inv_mass = model.particles.inv_mass
-    for i in range(x.shape[0]):
+    for i in range(n):
         for k in range(dim):
             for lane in range(width):
                 a[i, k, lane] = f[i, k, lane] * inv_mass[i]
 
 
 # --- energy (per system: x, v (n, d)) -------------------------------------------------------
-
-@kernel(**LANE_FLAGS)
-def kinetic_energy(particles, v):
-    """KE = sum 1/2 m |v|^2 (J) of one system, v (n, d)."""
-    kinetic = 0.0
-    for i in range(v.shape[0]):
-        for k in range(v.shape[1]):
-            kinetic += 0.5 * particles.mass[i] * v[i, k] ** 2
-    return kinetic
-
 
 @optional(absent=0.0)
 @kernel(**LANE_FLAGS)
@@ -211,16 +199,14 @@ def spring_energy(springs, x):
 
 
 @kernel(**LANE_FLAGS)
-def potential_energy(model, x):
-    """Potential energy (J) of the conservative fields (gravity, attractors) of one system."""
-    return (gravity_potential(model.gravity, model.particles, x)
-            + attractor_potential(model.attractors, model.particles, x))
-
-
-@kernel(**LANE_FLAGS)
 def energy(model, x, v, out):
-    """Mechanical energy of one system (x, v (n, d)) into ``out`` (3,) J: kinetic, potential of
-    the fields (gravity, attractors), spring potential."""
-    out[0] = kinetic_energy(model.particles, v)
-    out[1] = potential_energy(model, x)
+    """Mechanical energy of one system (x, v (n, d)) into ``out`` (3,) J: kinetic
+    KE = sum 1/2 m |v|^2, potential of the fields (gravity, attractors), spring potential."""
+    kinetic = 0.0
+    for i in range(v.shape[0]):
+        for k in range(v.shape[1]):
+            kinetic += 0.5 * model.particles.mass[i] * v[i, k] ** 2
+    out[0] = kinetic
+    out[1] = (gravity_potential(model.gravity, model.particles, x)
+              + attractor_potential(model.attractors, model.particles, x))
     out[2] = spring_energy(model.springs, x)

@@ -223,6 +223,7 @@ def kernel(fn=None, *, entry: bool = False, **flags):
         if CACHE_DIR is not None:
             dispatcher._cache = PackageCache(f)
         dispatcher.entry = entry
+        dispatcher.kernel_options = flags
         return dispatcher
 
     return wrap if fn is None else wrap(fn)
@@ -304,16 +305,15 @@ def optional(fn=None, *, absent=None):
         # Generated with fixed arity: compile-time constants (a lane width) keep their literal
         # types through named arguments, not through *args, and numba wants the typing
         # function's signature to match the implementation's.
-        scope = {"fn": fn, "absent": absent, "NoneType": numba.types.NoneType}
+        scope = {"present": fn.py_func, "absent": absent, "NoneType": numba.types.NoneType}
         exec(f"def call({names}):\n"
              f"    raise TypeError('{fn.__name__} is called from compiled code only')\n"
-             f"def present({names}):\n    return fn({names})\n"
              f"def missing({names}):\n    return absent\n"
              f"def choose({names}):\n"
              f"    return missing if isinstance({first}, NoneType) else present\n", scope)
         call = scope["call"]
-        overload(call, jit_options=LANE_FLAGS, inline="always", prefer_literal=True)(
-            scope["choose"])
+        # the function itself is the implementation when the bundle exists (no wrapper level)
+        overload(call, jit_options=fn.kernel_options, prefer_literal=True)(scope["choose"])
         call.__name__ = call.__qualname__ = fn.__name__
         call.__module__ = fn.__module__
         call.__doc__ = fn.__doc__

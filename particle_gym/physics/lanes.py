@@ -171,32 +171,14 @@ def block_scratch(scratch, b):
 
 
 @kernel(**LANE_FLAGS)
-def advance_lanes(model, lanes, stepping, scratch, method, width, dim):
-    """Advance a block by ``stepping.num_substeps`` substeps of ``stepping.h`` with integrator
-    ``method``, colliding with the walls after each."""
-    method = literally(method)
-    width = literally(width)
-    dim = literally(dim)
-    h = stepping.h
-    size = lanes.v.size
-    vf, v_start = lanes.v.reshape(size), scratch.v_start.reshape(size)
-    begin(method, model, lanes, scratch, width, dim)
-    for _ in range(stepping.num_substeps):
-        for j in range(size):
-            v_start[j] = vf[j]
-        substep(method, model, lanes, h, scratch, width, dim)
-        for lane in range(width):
-            lanes.t[lane] += h
-        collide(model.walls, lanes.x, lanes.v, scratch.v_start, h, lanes.contacts,
-                scratch.tmp, width, dim)
-
-
-@kernel(**LANE_FLAGS)
 def advance_block(model, state, stepping, work, block, method, width, dim):
     """Advance the systems of block ``block`` of ``work`` (block B = work.first_block + block of
-    the batch: systems B * W .. B * W + W - 1).
+    the batch: systems B * W .. B * W + W - 1) by ``stepping.num_substeps`` substeps of
+    ``stepping.h`` with integrator ``method``, colliding with the walls after each.
 
-    Their new times (s) are left in ``work.lanes.t[block]`` and their wall contacts in
+    A block of one system steps in place; a wider one is copied lane-last into the workspace,
+    stepped there and copied back (padding lanes repeat the last system). The systems' new times
+    (s) are left in ``work.lanes.t[block]`` and their wall contacts in
     ``work.lanes.contacts[block]``; ``state.t`` itself is not written (the env step keeps the
     old time of a step it rolls back). Returns the number of systems in the block.
     """
@@ -214,24 +196,37 @@ def advance_block(model, state, stepping, work, block, method, width, dim):
         contacts[lane] = 0
     scratch = block_scratch(work.scratch, block)
     if width == 1:  # one system steps in place
-        lanes = Lanes(x[first].reshape((n, dim, 1)), v[first].reshape((n, dim, 1)),
-                      ctrl[first].reshape((n, dim, 1)), t, contacts)
-        advance_lanes(model, lanes, stepping, scratch, method, width, dim)
-        return count
-    bx, bv, bc = blk.x[block], blk.v[block], blk.ctrl[block]
-    for lane in range(width):
-        e = first + min(lane, count - 1)
-        for i in range(n):
-            for k in range(dim):
-                bx[i, k, lane] = x[e, i, k]
-                bv[i, k, lane] = v[e, i, k]
-                bc[i, k, lane] = ctrl[e, i, k]
-    advance_lanes(model, Lanes(bx, bv, bc, t, contacts), stepping, scratch, method, width, dim)
-    for lane in range(count):
-        for i in range(n):
-            for k in range(dim):
-                x[first + lane, i, k] = bx[i, k, lane]
-                v[first + lane, i, k] = bv[i, k, lane]
+        bx = x[first].reshape((n, dim, 1))
+        bv = v[first].reshape((n, dim, 1))
+        bc = ctrl[first].reshape((n, dim, 1))
+    else:
+        bx, bv, bc = blk.x[block], blk.v[block], blk.ctrl[block]
+        for lane in range(width):
+            e = first + min(lane, count - 1)
+            for i in range(n):
+                for k in range(dim):
+                    bx[i, k, lane] = x[e, i, k]
+                    bv[i, k, lane] = v[e, i, k]
+                    bc[i, k, lane] = ctrl[e, i, k]
+    lanes = Lanes(bx, bv, bc, t, contacts)
+    h = stepping.h
+    size = lanes.v.size
+    vf, v_start = lanes.v.reshape(size), scratch.v_start.reshape(size)
+    begin(method, model, lanes, scratch, width, dim)
+    for _ in range(stepping.num_substeps):
+        for j in range(size):
+            v_start[j] = vf[j]
+        substep(method, model, lanes, h, scratch, width, dim)
+        for lane in range(width):
+            t[lane] += h
+        collide(model.walls, lanes.x, lanes.v, scratch.v_start, h, contacts, scratch.tmp,
+                width, dim)
+    if width > 1:
+        for lane in range(count):
+            for i in range(n):
+                for k in range(dim):
+                    x[first + lane, i, k] = bx[i, k, lane]
+                    v[first + lane, i, k] = bv[i, k, lane]
     return count
 
 
