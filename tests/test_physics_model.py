@@ -228,9 +228,8 @@ def test_model_holds_only_what_the_scene_needs():
     model = b.finalize()
     assert model.dim == 2
     assert model.initial_position.shape == (2, 2)  # a 2-D scene stores two coordinates
-    # a kind of object the scene does not have is no bundle at all, so no loop is compiled for it
-    for name in ["gravity", "drag", "attractors", "winds", "walls"]:
-        assert getattr(model, name) is None, name
+    # a kind of object the scene does not have is a bundle of zero rows: no loop runs for it
+    assert model.gravity.acceleration.shape == (0, 2) and model.walls.normal.shape == (0, 2)
     assert model.springs.stiffness.shape == (1,)
     # the first version's flat names read as empty arrays of the right shape
     for name in ["gravity_acceleration", "attractor_center", "wind_base", "wind_amplitude",
@@ -252,7 +251,7 @@ def test_model_is_frozen_and_steps_do_not_mutate_it():
     before = {f"{name}.{field}": value.copy()
               for name, bundle in model._asdict().items() if bundle is not None
               for field, value in bundle._asdict().items() if isinstance(value, np.ndarray)}
-    assert len(before) == 4 + 1 + 4 + 3  # particles, gravity, springs, walls
+    assert len(before) == 4 + 1 + 1 + 4 + 3 + 4 + 3  # every bundle's arrays
     with pytest.raises(ValueError, match="read-only"):
         model.particles.mass[0] = 5.0
     with pytest.raises(AttributeError):

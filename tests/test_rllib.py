@@ -20,11 +20,14 @@ import pytest
 from gymnasium.vector import AutoresetMode
 
 from particle_gym import rllib as pg_rllib
-from particle_gym.envs import ChainBounceVectorEnv, ChainReachEnv, ChainReachVectorEnv
+from particle_gym.envs import ParticleEnv, ParticleVectorEnv
+from particle_gym.tasks.bounce import ChainBounce
+from particle_gym.tasks.reach import ChainReach
 from particle_gym.rllib import EnvCreator, check_env_runners, default_parallel
 
 REACH = "particle_gym/ChainReach-v0"
 BOUNCE = "particle_gym/ChainBounce-v0"
+HOLD = "particle_gym/ChainHold-v0"
 REACH_MODULE_ID = "particle_gym:" + REACH
 
 
@@ -33,7 +36,8 @@ REACH_MODULE_ID = "particle_gym:" + REACH
 
 def test_creator_returns_the_native_vector_env_when_asked_for_num_envs():
     env = EnvCreator(REACH)({"n_particles": 3, "num_envs": 5})
-    assert type(env) is ChainReachVectorEnv  # not a SyncVectorEnv over single envs
+    # the native vector env, not a SyncVectorEnv over single envs
+    assert type(env) is ParticleVectorEnv and type(env.task) is ChainReach
     assert env.num_envs == 5
     assert env.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
     assert env.spec.kwargs["n_particles"] == 3 and env.spec.max_episode_steps == 200
@@ -42,15 +46,16 @@ def test_creator_returns_the_native_vector_env_when_asked_for_num_envs():
     actions = np.random.default_rng(0).uniform(-1, 1, env.action_space.shape)
     for a, b in zip(env.step(actions)[:4], ref.step(actions)[:4], strict=True):
         np.testing.assert_array_equal(a, b, strict=True)
-    assert type(EnvCreator(BOUNCE)({"num_envs": 2})) is ChainBounceVectorEnv
+    bounce = EnvCreator(BOUNCE)({"num_envs": 2})
+    assert type(bounce) is ParticleVectorEnv and type(bounce.task) is ChainBounce
 
 
 def test_creator_returns_a_single_env_without_num_envs():
     env = EnvCreator(REACH)({"n_particles": 3})  # RLlib's "sync" and "async" modes
-    assert isinstance(env.unwrapped, ChainReachEnv)
+    assert isinstance(env.unwrapped, ParticleEnv) and type(env.unwrapped.task) is ChainReach
     assert env.spec.max_episode_steps == 200
     assert env.observation_space.shape == gym.make(REACH, n_particles=3).observation_space.shape
-    assert isinstance(EnvCreator(REACH)(None).unwrapped, ChainReachEnv)
+    assert type(EnvCreator(REACH)(None).unwrapped.task) is ChainReach
 
 
 def fake_ray(mode: str, cpus: float | None):
@@ -197,7 +202,7 @@ def small_ppo(env: str, mode: str = "vector_entry_point", env_config: dict | Non
 def runner_envs(algo):
     """(env class, num_envs, default_parallel()) in each remote env runner."""
     return algo.env_runner_group.foreach_env_runner(
-        lambda runner: (type(runner.env.unwrapped).__name__, runner.env.num_envs,
+        lambda runner: (type(runner.env.unwrapped.task).__name__, runner.env.num_envs,
                         default_parallel()),
         local_env_runner=False)
 
@@ -210,7 +215,7 @@ def test_ppo_two_iterations_on_the_native_vector_env(ray_cluster):
     try:
         assert check_env_runners(algo) == 2
         # each runner steps one native batch; a 1-CPU runner defaults to no numba threads
-        assert runner_envs(algo) == [("ChainReachVectorEnv", ENVS_PER_RUNNER, False)] * 2
+        assert runner_envs(algo) == [("ChainReach", ENVS_PER_RUNNER, False)] * 2
         for _ in range(2):
             result = algo.train()
         sampled = result["env_runners"]["num_env_steps_sampled_lifetime"]
@@ -224,11 +229,11 @@ def test_ppo_two_iterations_on_the_native_vector_env(ray_cluster):
 @pytest.mark.rllib
 @pytest.mark.slow
 def test_registered_creator_serves_the_plain_id(ray_cluster):
-    assert pg_rllib.register_rllib_envs() == [BOUNCE, REACH]
+    assert pg_rllib.register_rllib_envs() == [BOUNCE, HOLD, REACH]
     algo = small_ppo(REACH, env_config={"n_particles": 3}).build_algo()
     try:
         assert check_env_runners(algo) == 2
-        assert runner_envs(algo) == [("ChainReachVectorEnv", ENVS_PER_RUNNER, False)] * 2
+        assert runner_envs(algo) == [("ChainReach", ENVS_PER_RUNNER, False)] * 2
         obs_dims = algo.env_runner_group.foreach_env_runner(
             lambda runner: runner.env.single_observation_space.shape, local_env_runner=False)
         assert obs_dims == [gym.make(REACH, n_particles=3).observation_space.shape] * 2

@@ -22,6 +22,7 @@ import pytest
 from scipy.optimize import brentq
 
 from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
+from particle_gym.physics.forces import Dynamics
 from particle_gym.physics.implicit import assemble
 from particle_gym.physics.jit import bind
 from particle_gym.physics.lanes import Lanes, new_work
@@ -401,7 +402,7 @@ def implicit_matrix(x, v, h, model):
     one = Lanes(x.reshape(n, d, 1).copy(), v.reshape(n, d, 1).copy(), np.zeros((n, d, 1)),
                 np.zeros(1), np.zeros(1, dtype=np.int64))
     scratch = work.block_scratch(0)
-    args = (model, one, float(h), scratch, d)
+    args = (Dynamics.of(model), one, float(h), scratch, d)
     bind(assemble, args, literal_args=(4,))(*args)  # d is compile-time
     imp = scratch.implicit
     a = np.zeros((n * d, n * d))

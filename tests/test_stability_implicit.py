@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
+from particle_gym.physics.forces import Dynamics
 from particle_gym.physics.implicit import (
     implicit_euler,
     new_implicit_scratch,
@@ -95,7 +96,7 @@ def implicit_step(model, x, v, h, band, t=0.4):
         **{f: getattr(implicit, f)[0] for f in implicit._fields if f != "bandwidth"}))
     one = Lanes(x.reshape(n, d, 1).copy(), v.reshape(n, d, 1).copy(), np.zeros((n, d, 1)),
                 np.array([t]), np.zeros(1, dtype=np.int64))
-    args = (model, one, float(h), scratch, 1, d)
+    args = (Dynamics.of(model), one, float(h), scratch, 1, d)
     bind(implicit_euler, args, literal_args=(4, 5))(*args)  # width and d are compile-time
     return one.x.reshape(n, d), one.v.reshape(n, d)
 
@@ -168,7 +169,7 @@ def test_scratch_for_a_spring_graph_that_is_not_a_chain(rng):
     assert work.scratch.implicit.bandwidth == 4
     chain, _ = new_work(1, n, 3, "implicit_euler", model.spring_ij[:5])
     assert chain.scratch.implicit.bandwidth == 1
-    assert new_work(1, n, 3, "rk4", model.spring_ij)[0].scratch.implicit is None
+    assert new_work(1, n, 3, "rk4", model.spring_ij)[0].scratch.implicit.rhs.size == 0
     system = ParticleSystem(model, integrator="implicit_euler")  # allocates what it needs
     system.step(0.01, 10)
     assert np.all(np.isfinite(system.x))

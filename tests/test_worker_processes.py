@@ -21,10 +21,10 @@ ENV_ID = "particle_gym:particle_gym/ChainReach-v0"
 
 env = gym.make(ENV_ID)
 single_obs, _ = env.reset(seed=3)
-print("make", type(env.unwrapped).__name__)
+print("make", type(env.unwrapped).__name__, type(env.unwrapped.task).__name__)
 
 native = gym.make_vec(ENV_ID, num_envs=4, vectorization_mode="vector_entry_point")
-print("make_vec", type(native).__name__)
+print("make_vec", type(native).__name__, type(native.task).__name__)
 native_obs, _ = native.reset(seed=3)
 np.testing.assert_array_equal(native_obs[0], single_obs)
 
@@ -75,7 +75,7 @@ def test_module_id_in_a_script_that_never_imports_the_package():
     proc = run_fresh()
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
-    assert lines[:2] == ["make ChainReachEnv", "make_vec ChainReachVectorEnv"]
+    assert lines[:2] == ["make ParticleEnv ChainReach", "make_vec ParticleVectorEnv ChainReach"]
     # both envs crossed the time limit (or ended sooner) at least once
     assert lines[2].startswith("cleanrl-style episodes ") and int(lines[2].split()[-1]) >= 2
 

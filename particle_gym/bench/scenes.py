@@ -162,7 +162,7 @@ def _env_defaults():
 
 def env_default(duration: float = 1.0, seed: int = 0, walls: bool = True) -> Scene:
     params, scene, env = _env_defaults()
-    model = scene.model if walls else scene.model._replace(walls=None)
+    model = scene.model if walls else scene.model.without_walls()
     x0 = model.initial_position.copy()  # straight, centred, at mid-height of the box
     n, d = x0.shape
     rng = np.random.default_rng(seed)

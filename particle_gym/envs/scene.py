@@ -59,8 +59,7 @@ class Scene:
     @property
     def gravity(self) -> np.ndarray:
         """(d,) m/s^2, the scene's total gravity (zeros without gravity)."""
-        g = self.model.gravity
-        return np.zeros(self.dim) if g is None else g.acceleration.sum(axis=0)
+        return self.model.gravity.acceleration.sum(axis=0)
 
     @classmethod
     def from_model(cls, model: Model, lower, upper, actuated="all",

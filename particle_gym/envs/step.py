@@ -31,7 +31,7 @@ import numpy as np
 from numba import literally
 
 from particle_gym.physics.forces import energy
-from particle_gym.physics.jit import LANE_FLAGS, kernel, optional
+from particle_gym.physics.jit import LANE_FLAGS, kernel
 from particle_gym.physics.lanes import Stepping, advance_block, finite_and_slower_than
 
 # m/s: velocity components smaller than this are set to zero after an env step; far below any
@@ -98,8 +98,7 @@ def all_finite(a):
     return True
 
 
-@optional(absent=0.0)
-@kernel(**LANE_FLAGS)
+@kernel(inline="always", **LANE_FLAGS)
 def wind_work(winds, t0, t1, x, x_before):
     """J, the work of the uniform winds on one system over [t0, t1] (trapezoid in time):
     (F_w(t0) + F_w(t1))/2 . sum_i (x_i - x_before_i)."""

@@ -216,7 +216,7 @@ def speed_limit(scene: Scene, max_force: float) -> float:
     diag = scene.diagonal
     m = float(model.particles.mass.min())
     ks = 0.0
-    if model.springs is not None:
+    if model.num_springs:
         per_particle = np.zeros(model.num_particles)
         np.add.at(per_particle, model.springs.ij.ravel(), np.repeat(model.springs.stiffness, 2))
         ks = max(2 * float(model.springs.stiffness.max()), float(per_particle.max()))

@@ -1,8 +1,8 @@
 """Point-plane walls (handout, "Bouncing off the walls"), for a block of W systems lane-last.
 
 Shapes as in ``forces.py``: ``x, v, v_start`` (n, d, W), ``contacts`` (W,), ``tmp`` (>= 3, W);
-``width`` and ``dim`` are compile-time constants. A model without walls compiles no collision
-code (``collide`` is :func:`~particle_gym.physics.jit.optional`).
+``width`` and ``dim`` are compile-time constants. A model without walls runs its loops zero
+times.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import math
 
 from numba import literally
 
-from particle_gym.physics.jit import LANE_FLAGS, kernel, optional
+from particle_gym.physics.jit import LANE_FLAGS, kernel
 
 # Where walls meet at less than 90 degrees, moving a particle onto one wall can put it behind
 # another; ``collide`` then repeats the pass (alternating projections onto the walls'
@@ -48,7 +48,6 @@ def wall_depths(x, i, walls, w, depth, width, dim):
             depth[lane] += (x[i, k, lane] - walls.point[w, k]) * walls.normal[w, k]
 
 
-@optional
 @kernel(**LANE_FLAGS)
 def collide(walls, x, v, v_start, h, contacts, tmp, width, dim):
     """Collisions at the end of a substep of ``h`` seconds: the handout's detection and response

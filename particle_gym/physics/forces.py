@@ -20,10 +20,39 @@ line in :func:`accelerations`; conservative forces also add their potential ener
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
-from numba import literally
+import numpy as np
 
-from particle_gym.physics.jit import LANE_FLAGS, kernel, optional
+from particle_gym.physics.jit import LANE_FLAGS, kernel
+from particle_gym.physics.model import Attractors, Drag, Gravity, Springs, Winds
+
+
+class Dynamics(NamedTuple):
+    """What the derivative evaluation reads: the masses and the force bundles of a model
+    (:func:`dynamics`). Smaller than the whole model, so a call of :func:`accelerations` passes
+    fewer arrays (numba passes a bundle as all of its arrays' fields)."""
+
+    mass: np.ndarray  # (n,) kg
+    inv_mass: np.ndarray  # (n,) 1/kg
+    gravity: Gravity
+    drag: Drag
+    springs: Springs
+    attractors: Attractors
+    winds: Winds
+
+    @classmethod
+    def of(cls, model) -> Dynamics:
+        """The dynamics of ``model`` (from Python; compiled code uses :func:`dynamics`)."""
+        return cls(model.particles.mass, model.particles.inv_mass, model.gravity, model.drag,
+                   model.springs, model.attractors, model.winds)
+
+
+@kernel(inline="always", **LANE_FLAGS)
+def dynamics(model):
+    """The :class:`Dynamics` of ``model``."""
+    return Dynamics(model.particles.mass, model.particles.inv_mass, model.gravity, model.drag,
+                    model.springs, model.attractors, model.winds)
 
 # Below this spring length (m) the spring direction is undefined and the spring adds no force.
 SPRING_MIN_LENGTH = 1e-12
@@ -43,20 +72,18 @@ def spring_geometry(x, v, a, b, lane, dim):
     return length2, ldot_l
 
 
-@optional
-@kernel(**LANE_FLAGS)
-def add_gravity(gravity, particles, f, width, dim):
+@kernel(inline="always", **LANE_FLAGS)
+def add_gravity(gravity, mass, f, width, dim):
     """Uniform gravity (handout, "Gravity"): f_i += m_i G for every field G."""
     for g in range(gravity.acceleration.shape[0]):
         for i in range(f.shape[0]):
             for k in range(dim):
-                weight = particles.mass[i] * gravity.acceleration[g, k]
+                weight = mass[i] * gravity.acceleration[g, k]
                 for lane in range(width):
                     f[i, k, lane] += weight
 
 
-@optional
-@kernel(**LANE_FLAGS)
+@kernel(inline="always", **LANE_FLAGS)
 def add_drag(drag, v, f, width, dim):
     """Viscous drag (handout, "Viscous drag"): f_i -= k_drag v_i."""
     for q in range(drag.coefficient.shape[0]):
@@ -66,8 +93,7 @@ def add_drag(drag, v, f, width, dim):
                     f[i, k, lane] -= drag.coefficient[q] * v[i, k, lane]
 
 
-@optional
-@kernel(**LANE_FLAGS)
+@kernel(inline="always", **LANE_FLAGS)
 def add_springs(springs, x, v, f, width, dim):
     """Damped springs (handout, "Damped spring"), l = x_a - x_b:
     f_a = -[ks (|l| - r) + kd (l_dot . l)/|l|] l/|l|,  f_b = -f_a."""
@@ -90,9 +116,8 @@ def add_springs(springs, x, v, f, width, dim):
                 f[b, k, lane] += fk
 
 
-@optional
-@kernel(**LANE_FLAGS)
-def add_attractors(attractors, particles, x, f, tmp, width, dim):
+@kernel(inline="always", **LANE_FLAGS)
+def add_attractors(attractors, mass, x, f, tmp, width, dim):
     """Point attractors: f_i -= s m_i (x_i - c) / (|x_i - c|^2 + e^2)^1.5 (s < 0 repels)."""
     r2, scale = tmp[0], tmp[1]
     for c in range(attractors.strength.shape[0]):
@@ -104,15 +129,14 @@ def add_attractors(attractors, particles, x, f, tmp, width, dim):
                 for lane in range(width):
                     r2[lane] += (x[i, k, lane] - attractors.center[c, k]) ** 2
             for lane in range(width):
-                scale[lane] = (attractors.strength[c] * particles.mass[i]
+                scale[lane] = (attractors.strength[c] * mass[i]
                                / ((r2[lane] + e2) * math.sqrt(r2[lane] + e2)))
             for k in range(dim):
                 for lane in range(width):
                     f[i, k, lane] -= scale[lane] * (x[i, k, lane] - attractors.center[c, k])
 
 
-@optional
-@kernel(**LANE_FLAGS)
+@kernel(inline="always", **LANE_FLAGS)
 def add_winds(winds, t, f, tmp, width, dim):
     """Uniform time-dependent forces: f_i += base + amplitude sin(omega t + phase)."""
     s_t = tmp[0]
@@ -125,17 +149,16 @@ def add_winds(winds, t, f, tmp, width, dim):
                     f[i, k, lane] += winds.base[w, k] + winds.amplitude[w, k] * s_t[lane]
 
 
-@kernel(**LANE_FLAGS)
-def accelerations(model, x, v, t, ctrl, f, a, tmp, width, dim):
+@kernel(inline="always", **LANE_FLAGS)
+def accelerations(dyn, x, v, t, ctrl, f, a, tmp, width, dim):
     """Derivative evaluation for a block (the handout's derivEval): clear the force accumulators
     ``f``, let every force object add its contribution at state (x, v, t), gather ``a = f/m``.
 
     The control force ``ctrl`` (N, held constant over a step) is the first contribution; the
-    model's force bundles follow (a bundle the model does not have compiles to nothing).
-    Outputs ``f`` (N) and ``a`` (m/s^2), both (n, d, W).
+    model's force bundles follow (a kind the model does not have has zero rows). Outputs ``f``
+    (N) and ``a`` (m/s^2), both (n, d, W). Compiled into each caller, from one call site there
+    (a call passing the bundles costs about as much as a small chain's evaluation).
     """
-    width = literally(width)
-    dim = literally(dim)
     n = x.shape[0]
     # 1. clear the accumulators; the control force is the first contribution
     for i in range(n):
@@ -143,13 +166,13 @@ def accelerations(model, x, v, t, ctrl, f, a, tmp, width, dim):
             for lane in range(width):
                 f[i, k, lane] = ctrl[i, k, lane]
     # 2. every force object adds its contribution
-    add_gravity(model.gravity, model.particles, f, width, dim)
-    add_drag(model.drag, v, f, width, dim)
-    add_springs(model.springs, x, v, f, width, dim)
-    add_attractors(model.attractors, model.particles, x, f, tmp, width, dim)
-    add_winds(model.winds, t, f, tmp, width, dim)
+    add_gravity(dyn.gravity, dyn.mass, f, width, dim)
+    add_drag(dyn.drag, v, f, width, dim)
+    add_springs(dyn.springs, x, v, f, width, dim)
+    add_attractors(dyn.attractors, dyn.mass, x, f, tmp, width, dim)
+    add_winds(dyn.winds, t, f, tmp, width, dim)
     # 3. gather: dv/dt = f/m (dx/dt = v needs no copy)
-    inv_mass = model.particles.inv_mass
+    inv_mass = dyn.inv_mass
     for i in range(n):
         for k in range(dim):
             for lane in range(width):
@@ -158,8 +181,7 @@ def accelerations(model, x, v, t, ctrl, f, a, tmp, width, dim):
 
 # --- energy (per system: x, v (n, d)) -------------------------------------------------------
 
-@optional(absent=0.0)
-@kernel(**LANE_FLAGS)
+@kernel(inline="always", **LANE_FLAGS)
 def gravity_potential(gravity, particles, x):
     """U = -sum m G . x (J) of one system."""
     potential = 0.0
@@ -170,8 +192,7 @@ def gravity_potential(gravity, particles, x):
     return potential
 
 
-@optional(absent=0.0)
-@kernel(**LANE_FLAGS)
+@kernel(inline="always", **LANE_FLAGS)
 def attractor_potential(attractors, particles, x):
     """U = -sum s m / sqrt(|x - c|^2 + e^2) (J) of one system."""
     potential = 0.0
@@ -185,8 +206,7 @@ def attractor_potential(attractors, particles, x):
     return potential
 
 
-@optional(absent=0.0)
-@kernel(**LANE_FLAGS)
+@kernel(inline="always", **LANE_FLAGS)
 def spring_energy(springs, x):
     """U = sum 1/2 ks (|l| - r)^2 (J) of one system."""
     energy = 0.0

@@ -22,7 +22,7 @@ from typing import NamedTuple
 import numpy as np
 
 from particle_gym.physics.forces import SPRING_MIN_LENGTH, accelerations, spring_geometry
-from particle_gym.physics.jit import LANE_FLAGS, kernel, optional
+from particle_gym.physics.jit import LANE_FLAGS, kernel
 
 
 class ImplicitScratch(NamedTuple):
@@ -61,8 +61,7 @@ def new_implicit_scratch(blocks: int, n: int, d: int, bandwidth: int) -> Implici
                            np.zeros((blocks, *band)), bandwidth)
 
 
-@optional(absent=0.0)
-@kernel(**LANE_FLAGS)
+@kernel(inline="always", **LANE_FLAGS)
 def total_drag(drag):
     """Sum of the drag coefficients (N s/m); -df/dv of the drag is this times I."""
     c = 0.0
@@ -71,8 +70,7 @@ def total_drag(drag):
     return c
 
 
-@optional
-@kernel(**LANE_FLAGS)
+@kernel(inline="always", **LANE_FLAGS)
 def add_spring_jacobians(springs, x, v, h, work, dim):
     """Add the springs to rhs = h (f0 + h df/dx v0) and to A = M - h df/dv - h^2 df/dx.
 
@@ -125,16 +123,16 @@ def add_spring_jacobians(springs, x, v, h, work, dim):
 
 
 @kernel(**LANE_FLAGS)
-def assemble(model, lanes, h, scratch, dim):
+def assemble(dyn, lanes, h, scratch, dim):
     """Forces f0 at the substep's start and the linear system of the substep into
     ``scratch.implicit``: rhs = h (f0 + h df/dx v0), A = M - h df/dv - h^2 df/dx."""
     work = scratch.implicit
     n = lanes.x.shape[0]
     f = scratch.f.reshape((n, dim))
-    accelerations(model, lanes.x, lanes.v, lanes.t, lanes.ctrl, scratch.f, scratch.a,
+    accelerations(dyn, lanes.x, lanes.v, lanes.t, lanes.ctrl, scratch.f, scratch.a,
                   scratch.tmp, 1, dim)
-    c_drag = total_drag(model.drag)
-    mass = model.particles.mass
+    c_drag = total_drag(dyn.drag)
+    mass = dyn.mass
     if work.bandwidth <= 1:
         for r in range(dim):
             for i in range(n):
@@ -152,7 +150,7 @@ def assemble(model, lanes, h, scratch, dim):
     for i in range(n):
         for k in range(dim):
             work.rhs[i, k] = h * f[i, k]
-    add_spring_jacobians(model.springs, lanes.x, lanes.v, h, work, dim)
+    add_spring_jacobians(dyn.springs, lanes.x, lanes.v, h, work, dim)
 
 
 @kernel(**LANE_FLAGS)
@@ -246,11 +244,11 @@ def solve_banded_cholesky(work, n, d):
 
 
 @kernel(**LANE_FLAGS)
-def implicit_euler(model, lanes, h, scratch, width, dim):
+def implicit_euler(dyn, lanes, h, scratch, width, dim):
     """One linearised backward-Euler substep of one system (``width`` = 1), in place."""
     n = lanes.x.shape[0]
     work = scratch.implicit
-    assemble(model, lanes, h, scratch, dim)
+    assemble(dyn, lanes, h, scratch, dim)
     if work.bandwidth <= 1:
         solve_block_tridiagonal(work, n, dim)
     else:

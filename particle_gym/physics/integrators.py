@@ -2,7 +2,13 @@
 
 Each explicit method advances a block of W systems (``lanes``: x, v, ctrl (n, d, W) and t (W,),
 see ``lanes.py``) by one substep of ``h`` seconds in place, written from its textbook definition
-on the phase-space vector y = [x, v] with dy/dt = [v, a(x, v, t)] (``forces.accelerations``).
+on the phase-space vector y = [x, v] with dy/dt = [v, a(x, v, t)] (``forces.accelerations`` of
+the model's ``dyn``, a ``forces.Dynamics``). Each is compiled into the driver that calls it
+(``inline="always"``: a call of a function taking the driver's bundles costs as much as a small
+chain's substep), and calls the derivative evaluation from one place, which is compiled in too.
+A function compiled into its caller so must not assign to an element of a bundle's array
+through the bundle (``scratch.t_stage[lane] = ...``): numba's inliner loses such writes. Bind the
+array to a name first (``t_stage = scratch.t_stage``); the golden trajectories catch it.
 ``scratch`` is the block's named workspace. Implicit Euler (``implicit.py``) solves one system
 per block.
 
@@ -30,55 +36,65 @@ from particle_gym.physics.jit import LANE_FLAGS, kernel
 # --- the methods ----------------------------------------------------------------------------
 
 
-@kernel(**LANE_FLAGS)
-def euler(model, lanes, h, scratch, width, dim):
+@kernel(inline="always", **LANE_FLAGS)
+def euler(dyn, lanes, h, scratch, width, dim):
     """Explicit Euler: y <- y + h f(y)."""
     size = lanes.x.size
     xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
-    accelerations(model, lanes.x, lanes.v, lanes.t, lanes.ctrl, scratch.f, scratch.a,
+    accelerations(dyn, lanes.x, lanes.v, lanes.t, lanes.ctrl, scratch.f, scratch.a,
                   scratch.tmp, width, dim)
     for j in range(size):
         xf[j] += h * vf[j]
         vf[j] += h * af[j]
 
 
-@kernel(**LANE_FLAGS)
-def semi_implicit_euler(model, lanes, h, scratch, width, dim):
+@kernel(inline="always", **LANE_FLAGS)
+def semi_implicit_euler(dyn, lanes, h, scratch, width, dim):
     """Semi-implicit (symplectic) Euler: v <- v + h a(x, v); x <- x + h v (the new v)."""
     size = lanes.x.size
     xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
-    accelerations(model, lanes.x, lanes.v, lanes.t, lanes.ctrl, scratch.f, scratch.a,
+    accelerations(dyn, lanes.x, lanes.v, lanes.t, lanes.ctrl, scratch.f, scratch.a,
                   scratch.tmp, width, dim)
     for j in range(size):
         vf[j] += h * af[j]
         xf[j] += h * vf[j]
 
 
-@kernel(**LANE_FLAGS)
-def midpoint(model, lanes, h, scratch, width, dim):
-    """Explicit midpoint: y <- y + h f(y + (h/2) f(y))."""
+@kernel(inline="always", **LANE_FLAGS)
+def midpoint(dyn, lanes, h, scratch, width, dim):
+    """Explicit midpoint: y <- y + h f(y + (h/2) f(y)). (Stages in a loop around one
+    derivative evaluation, which is compiled in once; stage 0 evaluates at a copy of y.)"""
     size = lanes.x.size
     xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
     xtf, vtf = scratch.xt.reshape(size), scratch.vt.reshape(size)
-    accelerations(model, lanes.x, lanes.v, lanes.t, lanes.ctrl, scratch.f, scratch.a,
-                  scratch.tmp, width, dim)
+    t, t_stage = lanes.t, scratch.t_stage
     for j in range(size):
-        xtf[j] = xf[j] + 0.5 * h * vf[j]
-        vtf[j] = vf[j] + 0.5 * h * af[j]
+        xtf[j] = xf[j]
+        vtf[j] = vf[j]
     for lane in range(width):
-        scratch.t_stage[lane] = lanes.t[lane] + 0.5 * h
-    accelerations(model, scratch.xt, scratch.vt, scratch.t_stage, lanes.ctrl, scratch.f,
-                  scratch.a, scratch.tmp, width, dim)
-    for j in range(size):
-        xf[j] += h * vtf[j]
-        vf[j] += h * af[j]
+        t_stage[lane] = t[lane]
+    for stage in range(2):
+        accelerations(dyn, scratch.xt, scratch.vt, t_stage, lanes.ctrl, scratch.f, scratch.a,
+                      scratch.tmp, width, dim)
+        if stage == 0:
+            for j in range(size):
+                xtf[j] = xf[j] + 0.5 * h * vf[j]
+                vtf[j] = vf[j] + 0.5 * h * af[j]
+            for lane in range(width):
+                t_stage[lane] = t[lane] + 0.5 * h
+        else:
+            for j in range(size):
+                xf[j] += h * vtf[j]
+                vf[j] += h * af[j]
 
 
-@kernel(**LANE_FLAGS)
-def rk4(model, lanes, h, scratch, width, dim):
+@kernel(inline="always", **LANE_FLAGS)
+def rk4(dyn, lanes, h, scratch, width, dim):
     """Classical Runge-Kutta:
     k1 = f(y), k2 = f(y + h/2 k1), k3 = f(y + h/2 k2), k4 = f(y + h k3),
-    y <- y + h/6 (k1 + 2 k2 + 2 k3 + k4); the position rates are the stage velocities."""
+    y <- y + h/6 (k1 + 2 k2 + 2 k3 + k4); the position rates are the stage velocities.
+    (Stages in a loop around one derivative evaluation, which is compiled in once; stage 0
+    evaluates at a copy of y.)"""
     size = lanes.x.size
     xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
     x0, v0 = scratch.x0.reshape(size), scratch.v0.reshape(size)
@@ -88,48 +104,51 @@ def rk4(model, lanes, h, scratch, width, dim):
     for j in range(size):
         x0[j] = xf[j]
         v0[j] = vf[j]
-    accelerations(model, lanes.x, lanes.v, t, lanes.ctrl, scratch.f, scratch.a, scratch.tmp,
-                  width, dim)
-    for j in range(size):
-        acc_x[j] = v0[j]
-        acc_v[j] = af[j]
-        xtf[j] = x0[j] + 0.5 * h * v0[j]
-        vtf[j] = v0[j] + 0.5 * h * af[j]
+        xtf[j] = xf[j]
+        vtf[j] = vf[j]
     for lane in range(width):
-        t_stage[lane] = t[lane] + 0.5 * h
-    accelerations(model, scratch.xt, scratch.vt, t_stage, lanes.ctrl, scratch.f, scratch.a,
-                  scratch.tmp, width, dim)
-    for j in range(size):
-        acc_x[j] += 2.0 * vtf[j]
-        acc_v[j] += 2.0 * af[j]
-        xtf[j] = x0[j] + 0.5 * h * vtf[j]
-        vtf[j] = v0[j] + 0.5 * h * af[j]
-    accelerations(model, scratch.xt, scratch.vt, t_stage, lanes.ctrl, scratch.f, scratch.a,
-                  scratch.tmp, width, dim)
-    for j in range(size):
-        acc_x[j] += 2.0 * vtf[j]
-        acc_v[j] += 2.0 * af[j]
-        xtf[j] = x0[j] + h * vtf[j]
-        vtf[j] = v0[j] + h * af[j]
-    for lane in range(width):
-        t_stage[lane] = t[lane] + h
-    accelerations(model, scratch.xt, scratch.vt, t_stage, lanes.ctrl, scratch.f, scratch.a,
-                  scratch.tmp, width, dim)
-    for j in range(size):
-        xf[j] = x0[j] + (h / 6.0) * (acc_x[j] + vtf[j])
-        vf[j] = v0[j] + (h / 6.0) * (acc_v[j] + af[j])
+        t_stage[lane] = t[lane]
+    for stage in range(4):
+        accelerations(dyn, scratch.xt, scratch.vt, t_stage, lanes.ctrl, scratch.f, scratch.a,
+                      scratch.tmp, width, dim)
+        if stage == 0:  # k1 = f(y)
+            for j in range(size):
+                acc_x[j] = v0[j]
+                acc_v[j] = af[j]
+                xtf[j] = x0[j] + 0.5 * h * v0[j]
+                vtf[j] = v0[j] + 0.5 * h * af[j]
+            for lane in range(width):
+                t_stage[lane] = t[lane] + 0.5 * h
+        elif stage == 1:  # k2 = f(y + h/2 k1)
+            for j in range(size):
+                acc_x[j] += 2.0 * vtf[j]
+                acc_v[j] += 2.0 * af[j]
+                xtf[j] = x0[j] + 0.5 * h * vtf[j]
+                vtf[j] = v0[j] + 0.5 * h * af[j]
+        elif stage == 2:  # k3 = f(y + h/2 k2)
+            for j in range(size):
+                acc_x[j] += 2.0 * vtf[j]
+                acc_v[j] += 2.0 * af[j]
+                xtf[j] = x0[j] + h * vtf[j]
+                vtf[j] = v0[j] + h * af[j]
+            for lane in range(width):
+                t_stage[lane] = t[lane] + h
+        else:  # k4 = f(y + h k3)
+            for j in range(size):
+                xf[j] = x0[j] + (h / 6.0) * (acc_x[j] + vtf[j])
+                vf[j] = v0[j] + (h / 6.0) * (acc_v[j] + af[j])
 
 
 @kernel(**LANE_FLAGS)
-def verlet_begin(model, lanes, scratch, width, dim):
+def verlet_begin(dyn, lanes, scratch, width, dim):
     """Velocity Verlet's first force evaluation of a call, a = a(x, v, t) into ``scratch.a``;
     later substeps reuse the last one."""
-    accelerations(model, lanes.x, lanes.v, lanes.t, lanes.ctrl, scratch.f, scratch.a,
+    accelerations(dyn, lanes.x, lanes.v, lanes.t, lanes.ctrl, scratch.f, scratch.a,
                   scratch.tmp, width, dim)
 
 
-@kernel(**LANE_FLAGS)
-def verlet(model, lanes, h, scratch, width, dim):
+@kernel(inline="always", **LANE_FLAGS)
+def verlet(dyn, lanes, h, scratch, width, dim):
     """Velocity Verlet: x <- x + h v + h^2/2 a;  v_half = v + h/2 a;
     a' = a(x, v_pred, t + h) with v_pred = v_half + h/2 a = v + h a;  v <- v_half + h/2 a';
     a' is kept in ``scratch.a`` as the next substep's a.
@@ -144,14 +163,15 @@ def verlet(model, lanes, h, scratch, width, dim):
     size = lanes.x.size
     xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
     vtf, a2f = scratch.vt.reshape(size), scratch.a2.reshape(size)
+    t, t_stage = lanes.t, scratch.t_stage
     for j in range(size):
         xf[j] += h * vf[j] + 0.5 * h * h * af[j]
         vf[j] += 0.5 * h * af[j]
         vtf[j] = vf[j] + 0.5 * h * af[j]
     for lane in range(width):
-        scratch.t_stage[lane] = lanes.t[lane] + h
-    accelerations(model, lanes.x, scratch.vt, scratch.t_stage, lanes.ctrl, scratch.f,
-                  scratch.a2, scratch.tmp, width, dim)
+        t_stage[lane] = t[lane] + h
+    accelerations(dyn, lanes.x, scratch.vt, t_stage, lanes.ctrl, scratch.f, scratch.a2,
+                  scratch.tmp, width, dim)
     for j in range(size):
         vf[j] += 0.5 * h * a2f[j]
         af[j] = a2f[j]
@@ -223,7 +243,7 @@ class IntegratorInfo:
         amplification: ``(h, k, c) -> (..., m, m)`` one-step map on x'' = -k x - c x', as the
             kernel codes it (m = 2 for the state (x, v), 3 for Verlet's (x, v, a)); k, c
             broadcast to a common shape.
-        substep: the compiled function (model, lanes, h, scratch, width, dim).
+        substep: the compiled function (dyn, lanes, h, scratch, width, dim).
     """
 
     code: int
@@ -256,31 +276,31 @@ _BY_CODE = [info.substep for info in INTEGRATORS.values()]
 VERLET = INTEGRATORS["verlet"].code
 
 
-def substep(method, model, lanes, h, scratch, width, dim):
+def substep(method, dyn, lanes, h, scratch, width, dim):
     """One substep of integrator ``method`` (a compile-time constant code); compiled code only."""
     raise TypeError("substep is called from compiled code only")
 
 
 @overload(substep, jit_options=LANE_FLAGS, inline="always", prefer_literal=True)
-def _substep(method, model, lanes, h, scratch, width, dim):
+def _substep(method, dyn, lanes, h, scratch, width, dim):
     if not isinstance(method, types.IntegerLiteral):
-        return lambda method, model, lanes, h, scratch, width, dim: literally(method)
+        return lambda method, dyn, lanes, h, scratch, width, dim: literally(method)
     fn = _BY_CODE[method.literal_value]
-    return lambda method, model, lanes, h, scratch, width, dim: fn(
-        model, lanes, h, scratch, width, dim)
+    return lambda method, dyn, lanes, h, scratch, width, dim: fn(
+        dyn, lanes, h, scratch, width, dim)
 
 
-def begin(method, model, lanes, scratch, width, dim):
+def begin(method, dyn, lanes, scratch, width, dim):
     """What ``method`` does once per call before its substeps (Verlet: its first force
     evaluation; the others: nothing); compiled code only."""
     raise TypeError("begin is called from compiled code only")
 
 
 @overload(begin, jit_options=LANE_FLAGS, inline="always", prefer_literal=True)
-def _begin(method, model, lanes, scratch, width, dim):
+def _begin(method, dyn, lanes, scratch, width, dim):
     if not isinstance(method, types.IntegerLiteral):
-        return lambda method, model, lanes, scratch, width, dim: literally(method)
+        return lambda method, dyn, lanes, scratch, width, dim: literally(method)
     if method.literal_value == VERLET:
-        return lambda method, model, lanes, scratch, width, dim: verlet_begin(
-            model, lanes, scratch, width, dim)
-    return lambda method, model, lanes, scratch, width, dim: None
+        return lambda method, dyn, lanes, scratch, width, dim: verlet_begin(
+            dyn, lanes, scratch, width, dim)
+    return lambda method, dyn, lanes, scratch, width, dim: None

@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import inspect
 import logging
 import os
 import pathlib
@@ -41,7 +40,6 @@ import threading
 
 import numba
 from numba.core.caching import CompileResultCacheImpl, FunctionCache, _CacheLocator
-from numba.extending import overload
 
 logger = logging.getLogger("particle_gym")
 
@@ -289,35 +287,3 @@ def bind(dispatcher, args: tuple, literal_args: tuple = (), what: str = "this sc
 # every division that keeps the lane loops from being vectorised). A function compiled so must not
 # allocate arrays.
 LANE_FLAGS = dict(_nrt=False, error_model="numpy")
-
-
-def optional(fn=None, *, absent=None):
-    """``fn(bundle, *args)`` when ``bundle`` is a bundle of the model; ``absent`` (a constant,
-    None for nothing) when the bundle is None.
-
-    The choice is made when the caller is compiled (from the bundle's type), so a model without,
-    say, attractors compiles no attractor loop at all. The result is callable from compiled code
-    only. Use as ``@optional`` or ``optional(fn, absent=0.0)``.
-    """
-    def wrap(fn):
-        names = ", ".join(inspect.signature(fn.py_func).parameters)
-        first = names.split(",")[0]
-        # Generated with fixed arity: compile-time constants (a lane width) keep their literal
-        # types through named arguments, not through *args, and numba wants the typing
-        # function's signature to match the implementation's.
-        scope = {"present": fn.py_func, "absent": absent, "NoneType": numba.types.NoneType}
-        exec(f"def call({names}):\n"
-             f"    raise TypeError('{fn.__name__} is called from compiled code only')\n"
-             f"def missing({names}):\n    return absent\n"
-             f"def choose({names}):\n"
-             f"    return missing if isinstance({first}, NoneType) else present\n", scope)
-        call = scope["call"]
-        # the function itself is the implementation when the bundle exists (no wrapper level)
-        overload(call, jit_options=fn.kernel_options, prefer_literal=True)(scope["choose"])
-        call.__name__ = call.__qualname__ = fn.__name__
-        call.__module__ = fn.__module__
-        call.__doc__ = fn.__doc__
-        call.kernel = fn
-        return call
-
-    return wrap if fn is None else wrap(fn)

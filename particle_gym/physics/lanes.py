@@ -28,10 +28,10 @@ import numpy as np
 from numba import literally
 
 from particle_gym.physics.collisions import collide
-from particle_gym.physics.forces import accelerations, energy
+from particle_gym.physics.forces import accelerations, dynamics, energy
 from particle_gym.physics.implicit import ImplicitScratch, new_implicit_scratch, spring_bandwidth
 from particle_gym.physics.integrators import INTEGRATORS, begin, substep
-from particle_gym.physics.jit import LANE_FLAGS, kernel, optional
+from particle_gym.physics.jit import LANE_FLAGS, kernel
 
 # Systems per block for the explicit integrators: the measured optimum on the vector env
 # (docs/benchmarks.md, "Lanes").
@@ -76,7 +76,8 @@ class Scratch(NamedTuple):
     """A block's integrator workspace: f, a, a2, x0, v0, xt, vt, acc_x, acc_v, v_start
     (n, d, W) (forces, accelerations, stage and start states, RK4's sums, the substep's starting
     velocity); t_stage (W,) stage time; tmp (3, W) for the force and wall loops; implicit, an
-    :class:`~particle_gym.physics.implicit.ImplicitScratch` of one system, or None."""
+    :class:`~particle_gym.physics.implicit.ImplicitScratch` of one system (of zero size for the
+    other integrators)."""
 
     f: np.ndarray
     a: np.ndarray
@@ -90,7 +91,7 @@ class Scratch(NamedTuple):
     v_start: np.ndarray
     t_stage: np.ndarray
     tmp: np.ndarray
-    implicit: ImplicitScratch | None
+    implicit: ImplicitScratch
 
 
 class Work(NamedTuple):
@@ -110,8 +111,7 @@ class Work(NamedTuple):
     def block_scratch(self, b: int) -> Scratch:
         """The :class:`Scratch` of block ``b`` (views), for inspection from Python."""
         implicit = self.scratch.implicit
-        if implicit is not None:
-            implicit = ImplicitScratch(*[a[b] for a in implicit[:-1]], implicit.bandwidth)
+        implicit = ImplicitScratch(*[a[b] for a in implicit[:-1]], implicit.bandwidth)
         return Scratch(*[a[b] for a in self.scratch[:-1]], implicit)
 
     def split(self, parts: int) -> list[Work]:
@@ -121,9 +121,7 @@ class Work(NamedTuple):
         out = []
         for lo, hi in zip(edges[:-1], edges[1:], strict=False):
             implicit = self.scratch.implicit
-            if implicit is not None:
-                implicit = ImplicitScratch(*[a[lo:hi] for a in implicit[:-1]],
-                                           implicit.bandwidth)
+            implicit = ImplicitScratch(*[a[lo:hi] for a in implicit[:-1]], implicit.bandwidth)
             out.append(Work(Lanes(*[a[lo:hi] for a in self.lanes]),
                             Scratch(*[a[lo:hi] for a in self.scratch[:-1]], implicit),
                             self.first_block + lo))
@@ -146,19 +144,13 @@ def new_work(num_envs: int, num_particles: int, dim: int, integrator: str,
     block = (blocks, num_particles, dim, width)
     lanes = Lanes(np.zeros(block), np.zeros(block), np.zeros(block), np.zeros((blocks, width)),
                   np.zeros((blocks, width), dtype=np.int64))
-    implicit = None
     if integrator == "implicit_euler":
         implicit = new_implicit_scratch(blocks, num_particles, dim, spring_bandwidth(spring_ij))
+    else:  # of zero size: the same type for every integrator
+        implicit = new_implicit_scratch(blocks, 0, dim, 0)
     scratch = Scratch(*[np.zeros(block) for _ in range(10)], np.zeros((blocks, width)),
                       np.zeros((blocks, 3, width)), implicit)
     return Work(lanes, scratch, 0), width
-
-
-@optional
-@kernel(**LANE_FLAGS)
-def _implicit_block(implicit, b):
-    return ImplicitScratch(implicit.rhs[b], implicit.g[b], implicit.diag[b], implicit.off[b],
-                           implicit.band[b], implicit.bandwidth)
 
 
 @kernel(**LANE_FLAGS)
@@ -167,7 +159,8 @@ def block_scratch(scratch, b):
     s = scratch
     return Scratch(s.f[b], s.a[b], s.a2[b], s.x0[b], s.v0[b], s.xt[b], s.vt[b], s.acc_x[b],
                    s.acc_v[b], s.v_start[b], s.t_stage[b], s.tmp[b],
-                   _implicit_block(s.implicit, b))
+                   ImplicitScratch(s.implicit.rhs[b], s.implicit.g[b], s.implicit.diag[b],
+                                   s.implicit.off[b], s.implicit.band[b], s.implicit.bandwidth))
 
 
 @kernel(**LANE_FLAGS)
@@ -212,11 +205,12 @@ def advance_block(model, state, stepping, work, block, method, width, dim):
     h = stepping.h
     size = lanes.v.size
     vf, v_start = lanes.v.reshape(size), scratch.v_start.reshape(size)
-    begin(method, model, lanes, scratch, width, dim)
+    dyn = dynamics(model)
+    begin(method, dyn, lanes, scratch, width, dim)
     for _ in range(stepping.num_substeps):
         for j in range(size):
             v_start[j] = vf[j]
-        substep(method, model, lanes, h, scratch, width, dim)
+        substep(method, dyn, lanes, h, scratch, width, dim)
         for lane in range(width):
             t[lane] += h
         collide(model.walls, lanes.x, lanes.v, scratch.v_start, h, contacts, scratch.tmp,
@@ -282,9 +276,10 @@ def batch_accelerations(model, state, f, a, dim):
     n = state.x.shape[1]
     tmp = np.zeros((3, 1))
     t = np.zeros(1)
+    dyn = dynamics(model)
     for e in range(state.x.shape[0]):
         t[0] = state.t[e]
-        accelerations(model, state.x[e].reshape((n, dim, 1)), state.v[e].reshape((n, dim, 1)), t,
+        accelerations(dyn, state.x[e].reshape((n, dim, 1)), state.v[e].reshape((n, dim, 1)), t,
                       state.control[e].reshape((n, dim, 1)), f[e].reshape((n, dim, 1)),
                       a[e].reshape((n, dim, 1)), tmp, 1, dim)
 

@@ -9,9 +9,11 @@ The model is a tuple of named bundles, one per kind of object: ``model.particles
 ``model.springs.stiffness``, ``model.walls.normal``. The compiled kernels take the whole model
 and read the bundles by name. Each force in Witkin's handout is a *force object* that points at
 the particles it acts on and adds its contribution into the force accumulator; here every kind of
-force object is a bundle of arrays with one row per object. A kind the scene does not have is
-``None``, and the kernels are compiled without its loop: what a scene does not need is never
-computed (or compiled), and that is decided here, once, not by tests in the inner loop.
+force object is a bundle of arrays with one row per object. A kind the scene does not have is a
+bundle of zero rows, and its loop runs zero times: what a scene does not need is never computed,
+and that is decided here, once, not by tests in the inner loop. Every model therefore has the
+same compiled type, so one compilation of an integrator serves every scene (a type per
+combination of kinds would compile the whole step again for each; docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -132,17 +134,17 @@ class Walls(NamedTuple):
 class Model(NamedTuple):
     """Static description of a particle system; no step mutates it (its arrays are read-only).
 
-    ``n`` particles in d = 2 or 3 dimensions, SI units. A bundle is ``None`` when the scene has
-    no object of its kind (``particles`` always exists).
+    ``n`` particles in d = 2 or 3 dimensions, SI units. A bundle has zero rows when the scene has
+    no object of its kind.
     """
 
     particles: Particles
-    gravity: Gravity | None
-    drag: Drag | None
-    springs: Springs | None
-    attractors: Attractors | None
-    winds: Winds | None
-    walls: Walls | None
+    gravity: Gravity
+    drag: Drag
+    springs: Springs
+    attractors: Attractors
+    winds: Winds
+    walls: Walls
 
     @property
     def dim(self) -> int:
@@ -154,24 +156,30 @@ class Model(NamedTuple):
 
     @property
     def num_springs(self) -> int:
-        return 0 if self.springs is None else int(self.springs.ij.shape[0])
+        return int(self.springs.ij.shape[0])
 
     @property
     def num_walls(self) -> int:
-        return 0 if self.walls is None else int(self.walls.normal.shape[0])
+        return int(self.walls.normal.shape[0])
 
     def __reduce__(self):
         # an unpickled model is read-only too (and so keeps the kernels' compiled signature)
         return _rebuild_model, (tuple(self),)
 
+    def without_walls(self) -> Model:
+        """The same model with no walls."""
+        d = self.dim
+        return self._replace(walls=_bundle(Walls, np.zeros((0, d)), np.zeros((0, d)),
+                                           np.zeros(0), self.walls.contact_epsilon))
+
 
 def _rebuild_model(bundles) -> Model:
-    return Model(*[None if b is None else type(b)(*[
-        _frozen(a) if isinstance(a, np.ndarray) else a for a in b]) for b in bundles])
+    return Model(*[type(b)(*[_frozen(a) if isinstance(a, np.ndarray) else a for a in b])
+                   for b in bundles])
 
 
 # The flat attribute names of the first version of the model (``model.spring_stiffness``), each
-# the field of a bundle; an absent bundle reads as empty arrays of the right shape.
+# the field of a bundle.
 _FLAT_NAMES = {
     "particle_mass": ("particles", "mass"), "particle_inv_mass": ("particles", "inv_mass"),
     "initial_position": ("particles", "position"), "initial_velocity": ("particles", "velocity"),
@@ -192,17 +200,9 @@ _FLAT_NAMES = {
 
 def _flat(bundle_name: str, field: str):
     def get(model: Model) -> np.ndarray:
-        bundle = getattr(model, bundle_name)
-        if bundle is not None:
-            return getattr(bundle, field)
-        if field == "contact_epsilon":
-            return 0.0
-        d = model.dim
-        shape = {"ij": (0, 2), "acceleration": (0, d), "center": (0, d), "base": (0, d),
-                 "amplitude": (0, d), "point": (0, d), "normal": (0, d)}.get(field, (0,))
-        return np.zeros(shape, dtype=np.int64 if field == "ij" else np.float64)
+        return getattr(getattr(model, bundle_name), field)
 
-    get.__doc__ = f"``model.{bundle_name}.{field}`` (empty if the model has no {bundle_name})"
+    get.__doc__ = f"``model.{bundle_name}.{field}``"
     return property(get)
 
 
@@ -210,17 +210,9 @@ for _name, (_bundle_name, _field) in _FLAT_NAMES.items():
     setattr(Model, _name, _flat(_bundle_name, _field))
 
 
-def _bundle(cls, *arrays):
-    """A bundle of read-only copies of ``arrays``; None when it holds no object."""
-    if arrays[0].shape[0] == 0:
-        return None
-    frozen = []
-    for a in arrays:
-        if isinstance(a, np.ndarray):
-            a = np.ascontiguousarray(a).copy()
-            a.setflags(write=False)
-        frozen.append(a)
-    return cls(*frozen)
+def _bundle(cls, *fields):
+    """A bundle of read-only copies of the array ``fields`` (other fields as they are)."""
+    return cls(*[_frozen(f) if isinstance(f, np.ndarray) else f for f in fields])
 
 
 class ModelBuilder:
@@ -361,8 +353,7 @@ class ModelBuilder:
             return np.array([item[k] for item in items], dtype=np.float64)
 
         return Model(
-            particles=Particles(*[_frozen(a) for a in (
-                mass, 1.0 / mass, np.array(self._x), np.array(self._v))]),
+            particles=_bundle(Particles, mass, 1.0 / mass, np.array(self._x), np.array(self._v)),
             gravity=_bundle(Gravity, rows(self._gravity, d)),
             drag=_bundle(Drag, np.array(self._drag, dtype=np.float64)),
             springs=_bundle(

@@ -103,10 +103,9 @@ def frequency_bounds(model: Model) -> FrequencyBounds:
         stiff[j] += ks * (1.0 / m[j] + cross)
         damp[i] += kd * (1.0 / m[i] + cross)
         damp[j] += kd * (1.0 / m[j] + cross)
-    if model.attractors is not None:
-        a = model.attractors
-        stiff += float(np.sum(np.abs(a.strength) / a.softening ** 3))
-    k_drag = 0.0 if model.drag is None else float(model.drag.coefficient.sum())
+    a = model.attractors
+    stiff += float(np.sum(np.abs(a.strength) / a.softening ** 3))
+    k_drag = float(model.drag.coefficient.sum())
     damp += k_drag / m
     return FrequencyBounds(omega_max=float(math.sqrt(stiff.max())),
                            damping_max=float(damp.max()),
