@@ -76,6 +76,12 @@ def _difference(a, b, where: str) -> str:
         for key in a:
             if not data_equivalence(a[key], b[key], exact=True):
                 return _difference(a[key], b[key], f"{where}[{key!r}]")
+    if isinstance(a, (tuple, list)):
+        if len(a) != len(b):
+            return f"{where}: length {len(a)} != {len(b)}"
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            if not data_equivalence(x, y, exact=True):
+                return _difference(x, y, f"{where}[{i}]")
     if isinstance(a, np.ndarray) and (a.dtype != b.dtype or a.shape != b.shape):
         return f"{where}: {a.dtype}{a.shape} != {b.dtype}{b.shape}"
     return f"{where}: {a!r} != {b!r}"

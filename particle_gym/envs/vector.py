@@ -69,7 +69,7 @@ class ParticleVectorEnv(VectorEnv):
         autoreset_mode: an ``AutoresetMode`` or its value (see the module docstring).
         render_mode: None, ``"rgb_array"`` (``render()`` returns a tuple of frames, one per
             sub-environment, each ``(H, W, 3)`` uint8) or ``"human"`` (one window tiling the
-            first sub-environments).
+            first sub-environments, drawn by every reset and step; ``render()`` returns None).
         scene: a :class:`~particle_gym.envs.scene.Scene` instead of the task's default.
         **kwargs: the env's arguments (the Arguments table of the task's page).
     """
@@ -161,6 +161,8 @@ class ParticleVectorEnv(VectorEnv):
         self._elapsed[mask] = 0
         self._ended[mask] = False
         self._started = True
+        if self.render_mode == "human":
+            self.render()
         return self.batch.observe(), _merge({}, self.batch.reset_info(), mask)
 
     def _reset_envs(self, mask: np.ndarray) -> None:
@@ -171,7 +173,11 @@ class ParticleVectorEnv(VectorEnv):
     def step(self, actions):
         if not self._started:
             raise gym.error.ResetNeeded("call reset() before step()")
-        actions = as_action(actions)
+        raw, actions = actions, as_action(actions)
+        if actions.ndim == 0:  # SyncVectorEnv cannot iterate over it either: a TypeError
+            raise InvalidArgumentError(
+                f"actions must be an array of shape {self.action_space.shape} (one action per "
+                f"env), got the scalar {raw!r}")
         if self.autoreset_mode == AutoresetMode.DISABLED and self._ended.any():
             ended = np.flatnonzero(self._ended).tolist()
             raise gym.error.ResetNeeded(
