@@ -45,7 +45,7 @@ def assert_same_runs(a, b):
             assert same_bits(x, y)
 
 
-# --- refused calls change nothing ------------------------------------------------------------------
+# --- refused calls change nothing ----------------------------------------------------------------
 
 def test_refused_seed_list_reseeds_no_env():
     """reset(seed=[100, 101, -1, 103]) is refused before envs 0 and 1 are reseeded."""
@@ -74,7 +74,7 @@ def test_refused_set_state_with_a_slice_writes_no_env():
     assert_same_states(states(vec), before)
 
 
-# --- negative indices, too-fast states -------------------------------------------------------------
+# --- negative indices, too-fast states -----------------------------------------------------------
 
 def lifted_state(vec, env_index):
     """A state of env ``env_index`` with far more energy than its reset: the chain raised to
@@ -111,7 +111,8 @@ def test_set_state_with_a_negative_index_restarts_that_envs_energy_budget():
 
 def test_set_state_refuses_a_speed_above_the_divergence_bound():
     """A particle faster than speed_limit (|v_i|, as the divergence guard measures it) is refused:
-    the next observation would be outside observation_space."""
+    the guard calls such a state diverged, and a diverged step rolls back to it, so the next
+    observation could be outside observation_space (whose velocity bound is speed_limit)."""
     vec = make()
     limit = vec.unwrapped.batch.speed_limit
     before = states(vec)
@@ -139,7 +140,7 @@ def test_a_state_just_inside_the_speed_bound_is_accepted_and_observed_inside_the
             assert row in vec.single_observation_space
 
 
-# --- bad indices -----------------------------------------------------------------------------------
+# --- bad indices ---------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("env_index", [NUM_ENVS, -NUM_ENVS - 1, 100, 1.0, "1", None,
                                        np.array([0]), True],

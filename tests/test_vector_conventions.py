@@ -252,7 +252,7 @@ def test_human_mode_draws_a_window_on_reset_and_step(monkeypatch, mode):
     native.reset(seed=0)
     assert len(flips) == 1
     zero = np.zeros(native.action_space.shape)
-    for t in range(4):
+    for _ in range(4):
         _, _, terminated, truncated, _ = native.step(zero)
         if mode == AutoresetMode.DISABLED and (terminated | truncated).any():
             native.reset(options={"reset_mask": terminated | truncated})

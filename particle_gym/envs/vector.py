@@ -224,15 +224,39 @@ class ParticleVectorEnv(VectorEnv):
     # --- state access and drawing -----------------------------------------------------------------
 
     def _env_index(self, env_index) -> int:
+        """``env_index`` as an index in [0, num_envs): an integer in [-num_envs, num_envs - 1],
+        negative ones counted from the end, else ``InvalidArgumentError`` (a ``ValueError``)
+        naming it."""
         return integer("env_index", env_index, -self.num_envs, self.num_envs - 1) % self.num_envs
 
     def get_state(self, env_index: int):
-        """Copies of (x, v) of sub-environment ``env_index``, each (n_particles, dim)."""
+        """Copies of (x, v) of sub-environment ``env_index`` (an integer in [-num_envs,
+        num_envs - 1]), each (n_particles, dim) float64, m and m/s."""
         return self.batch.get_state(self._env_index(env_index))
 
     def set_state(self, env_index: int, x, v):
-        """Set sub-environment ``env_index``'s positions x and velocities v (validated)."""
-        self.batch.set_state(self._env_index(env_index), x, v)
+        """Set sub-environment ``env_index``'s positions x (m) and velocities v (m/s), each
+        (n_particles, dim), and restart its energy budget from them.
+
+        ``env_index`` in [-num_envs, num_envs - 1] (negative counts from the end); x finite and
+        inside the box; v finite with every particle's speed ``|v_i| <= speed_limit`` (a faster
+        state is one the divergence guard calls diverged, and outside ``observation_space``).
+        Everything is checked before anything is written: a refused call changes nothing.
+        """
+        env = self._env_index(env_index)
+        vs = np.asarray(v, dtype=np.float64)
+        limit = self.batch.speed_limit
+        if vs.shape == self.batch.system.v.shape[1:] and np.isfinite(vs).all():
+            # the guard's test, |v_i|^2 <= speed_limit^2 per particle (shape and finiteness are
+            # the batch's checks, with their own messages)
+            too_fast = np.flatnonzero(~((vs * vs).sum(axis=1) <= limit * limit))
+            if too_fast.size:
+                i = int(too_fast[0])
+                raise InvalidArgumentError(
+                    f"v: every particle's speed must be <= speed_limit = {limit:g} m/s, got "
+                    f"{np.linalg.norm(vs[i]):g} m/s for particle {i} (particles "
+                    f"{too_fast.tolist()} too fast)")
+        self.batch.set_state(env, x, vs)
 
     def render(self):
         """``rgb_array``: a tuple of ``num_envs`` frames (H, W, 3) uint8. ``human``: one window
