@@ -157,11 +157,27 @@ def test_reset_mask_resets_only_the_masked_envs_as_sync_does(env_id):
         for t in range(3):
             actions = rng.uniform(-1.0, 1.0, native.action_space.shape)
             assert_identical(native.step(actions), sync.step(actions), f"round {k} step {t}")
-        seed = [20, None, 22, None] if k == 1 else None
+        seed = {0: 40, 1: [20, None, 22, None]}.get(k)
         assert_identical(native.reset(seed=seed, options={"reset_mask": mask.copy()}),
                          sync.reset(seed=seed, options={"reset_mask": mask.copy()}),
                          f"reset_mask {mask}")
         assert_identical(native.np_random_seed, sync.np_random_seed, "np_random_seed")
+
+
+BAD_MASKS = {"list": [True, False, True, False], "int dtype": np.array([1, 0, 1, 0]),
+             "shape": np.ones(3, dtype=np.bool_), "no True": np.zeros(4, dtype=np.bool_)}
+
+
+@pytest.mark.parametrize("mask", list(BAD_MASKS.values()), ids=list(BAD_MASKS))
+def test_bad_reset_mask_raises_what_sync_raises_and_changes_nothing(mask):
+    native, sync = make_pair(REACH, 4, AutoresetMode.DISABLED)
+    assert_identical(native.reset(seed=8), sync.reset(seed=8), "reset")
+    with pytest.raises((TypeError, ValueError)) as from_sync:
+        sync.reset(options={"reset_mask": mask})
+    with pytest.raises(type(from_sync.value), match="reset_mask"):
+        native.reset(options={"reset_mask": mask})
+    actions = np.full(native.action_space.shape, -0.5)
+    assert_identical(native.step(actions), sync.step(actions), "after the refused reset")
 
 
 @pytest.mark.parametrize("env_id", ENV_IDS)
