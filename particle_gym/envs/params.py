@@ -85,6 +85,9 @@ class Arg:
         check: ``(name, value, params) -> converted value``; raises InvalidArgumentError.
         type_name: the type column of the docs table.
         range_text: the valid range as the docs table states it.
+        bounds: (low, high, low_open, high_open) of a real or integer argument checked by its
+            bounds (None for a choice or a custom check), for tests and tools that probe the
+            edges of the range.
     """
 
     unit: str
@@ -92,6 +95,7 @@ class Arg:
     check: Callable
     type_name: str
     range_text: str
+    bounds: tuple | None = None
 
 
 def arg(default, unit: str, doc: str, *, low=None, high=None, low_open=False, high_open=False,
@@ -104,6 +108,7 @@ def arg(default, unit: str, doc: str, *, low=None, high=None, low_open=False, hi
     override what the docs table shows.
     """
     kind = kind or type(default)
+    bounds = None
     if check is None:
         if choices is not None:
             check = lambda name, value, params: choice(name, value, choices)  # noqa: E731
@@ -112,13 +117,15 @@ def arg(default, unit: str, doc: str, *, low=None, high=None, low_open=False, hi
             lo = -(2 ** 62) if low is None else low
             check = lambda name, value, params: integer(name, value, lo, high)  # noqa: E731
             range_text = range_text or (f"[{lo}, {high}]" if high is not None else f">= {lo}")
+            bounds = (lo, high, False, False)
         else:
             lo = -math.inf if low is None else low
             hi = math.inf if high is None else high
             check = lambda name, value, params: real(  # noqa: E731
                 name, value, lo, hi, low_open, high_open)
             range_text = range_text or _interval(lo, hi, low_open, high_open)
-    meta = Arg(unit, doc, check, type_name or kind.__name__, range_text or "")
+            bounds = (lo, hi, low_open, high_open)
+    meta = Arg(unit, doc, check, type_name or kind.__name__, range_text or "", bounds)
     return field(default=default, metadata={"arg": meta})
 
 
