@@ -189,6 +189,9 @@ class ChainSB3VecEnv(VecEnv):
 
     def step_async(self, actions: np.ndarray) -> None:
         """Store ``actions`` (num_envs, action_dim) for :meth:`step_wait`."""
+        if actions is None:
+            raise ValueError(f"actions must be an array of shape ({self.num_envs}, "
+                             f"{self.action_space.shape[0]}), got None")
         self._actions = actions
 
     def step_wait(self) -> VecEnvStepReturn:

@@ -16,6 +16,7 @@ import pytest
 
 import particle_gym  # noqa: F401  (registers the ids)
 from particle_gym.envs.batch import Batch
+from particle_gym.envs.env import ParticleEnv
 from particle_gym.physics.collisions import PENETRATION_TOLERANCE
 
 REACH = "particle_gym/ChainReach-v0"
@@ -28,6 +29,22 @@ IDS = (REACH, BOUNCE, HOLD)
 # of |x|; the repeated passes stop at PENETRATION_TOLERANCE. No contact epsilon is added: the
 # chain scene's walls detect contacts at eps = 0.
 WALL_TOLERANCE = PENETRATION_TOLERANCE
+
+
+def make(env_id: str, **kwargs):
+    """The env without Gymnasium's wrappers (and without the kwargs ``gym.make`` appends to a
+    refusal's message, so a test of the message sees only the env's own words)."""
+    return ParticleEnv(gym.spec(env_id).kwargs["task"], **kwargs)
+
+
+def fit_bounce(env_id: str, kwargs: dict) -> dict:
+    """``kwargs`` plus, for ChainBounce in a box lower than its default heights, a target and a
+    start height inside the box."""
+    if env_id != BOUNCE or "box_size" not in kwargs:
+        return kwargs
+    size = kwargs["box_size"]
+    height = size if np.isscalar(size) else size[1]
+    return {"target_height": min(1.5, height), "start_height": min(0.5, height), **kwargs}
 
 
 def outside_walls(env) -> float:
@@ -100,7 +117,7 @@ def test_numeric_strings_are_refused_naming_the_parameter(env_id, name, value):
     """Fault: numeric strings were stored as strings (and failed inside numba at the first
     step)."""
     with pytest.raises(ValueError) as excinfo:
-        gym.make(env_id, **{name: value})
+        make(env_id, **{name: value})
     refusal(excinfo, name, value)
 
 
@@ -149,7 +166,7 @@ def test_wrong_types_name_the_parameter(env_id, name, value):
     """Fault: dim=2.0, integrator=['rk4'] and others gave errors that did not name the
     parameter."""
     with pytest.raises(ValueError) as excinfo:
-        gym.make(env_id, **{name: value})
+        make(env_id, **{name: value})
     message = str(excinfo.value)
     assert name in message, message
     assert re.search(r"[\[(][^\])]*,[^\])]*[\])]|one of", message), message
@@ -177,7 +194,7 @@ def test_noise_out_of_range_is_refused(name, value):
     """Fault: reset_noise_scale=1e308 failed at reset, >= 1e4 started outside
     observation_space."""
     with pytest.raises(ValueError) as excinfo:
-        gym.make(REACH, **{name: value})
+        make(REACH, **{name: value})
     refusal(excinfo, name, value)
 
 
@@ -185,13 +202,13 @@ def test_cross_field_refusal_names_both_parameters_and_values():
     """The chain must fit the box: the refusal names n_particles, rest_length and box_size
     with their values."""
     with pytest.raises(ValueError) as excinfo:
-        gym.make(REACH, n_particles=11, rest_length=0.2)
+        make(REACH, n_particles=11, rest_length=0.2)
     message = str(excinfo.value)
     for part in ("n_particles", "11", "rest_length", "0.2", "box_size"):
         assert part in message, message
 
 
-# --- 8. accepted extremes that broke the promises -------------------------------------------------
+# --- 8. accepted extremes that broke the promises ----------------------------------------------
 
 @pytest.mark.parametrize("env_id, name, value", [
     (REACH, "box_size", 1e200),
@@ -211,7 +228,7 @@ def test_extremes_are_refused(env_id, name, value):
     """Fault: these were accepted and gave reward -inf or +inf, energy inf, observations outside
     observation_space or particles outside the box."""
     with pytest.raises(ValueError) as excinfo:
-        gym.make(env_id, **{name: value})
+        make(env_id, **{name: value})
     refusal(excinfo, name, value)
 
 
@@ -253,11 +270,13 @@ def test_range_edges_keep_the_promises(env_id):
     walls."""
     edges = [({**_NEEDS.get(name, {}), name: value}) for name, value in _edges(env_id)]
     assert len(edges) >= 28
-    # box_size has its own check: (0, 1000] per axis
-    edges += [{"box_size": 1000.0}, {"box_size": (1e-6, 1000.0)},
-              {"box_size": 1e-6, "n_particles": 2, "rest_length": 1e-7}]
+    # box_size has its own check: (0, 1000] per axis; ChainBounce's box must hold its
+    # target_height of at least 1 mm
+    tiny = 1e-3 if env_id == BOUNCE else 1e-6
+    edges += [{"box_size": 1000.0}, {"box_size": (2.0, tiny)},
+              {"box_size": tiny, "n_particles": 2, "rest_length": tiny / 10}]
     for kwargs in edges:
-        env = gym.make(env_id, **kwargs)
+        env = gym.make(env_id, **fit_bounce(env_id, kwargs))
         try:
             check_episode(env, steps=200)
         except AssertionError as exc:
@@ -274,7 +293,7 @@ def test_strongest_forces_on_the_lightest_particles_stay_inside(env_id):
                     "integrator": "euler", "substeps": 1},
                    {"max_force": 1e4, "particle_mass": 1e-3, "box_size": 0.5,
                     "n_particles": 2, "rest_length": 0.1, "ctrl_dt": 10.0, "substeps": 1}):
-        env = gym.make(env_id, **kwargs)
+        env = gym.make(env_id, **fit_bounce(env_id, kwargs))
         check_episode(env, steps=200)
 
 
@@ -289,7 +308,7 @@ def test_ranges_are_documented(env_id):
         assert f.metadata["arg"].range_text in row, row
 
 
-# --- 10. smaller -----------------------------------------------------------------------------------
+# --- 10. smaller ---------------------------------------------------------------------------------
 
 def test_unknown_reset_option_is_refused_naming_the_known_ones():
     """Fault: unknown reset(options=...) keys were silently ignored."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numbers
+
 import gymnasium as gym
 import numpy as np
 
@@ -17,20 +19,36 @@ def check_render_mode(render_mode, modes=RENDER_MODES):
     return render_mode
 
 
-def as_action(action) -> np.ndarray:
-    """``action`` as a numeric array (float64 unless it already is a real array); an action that
-    is not real numbers (None, a string, complex numbers) raises ``TypeError`` naming it."""
-    if isinstance(action, np.ndarray) and action.dtype.kind in "fiub":
-        return action
+def real_array(name: str, value) -> np.ndarray:
+    """``value`` as a numeric array (float64 unless it already is a real array); one that is not
+    real numbers (None, a string, complex numbers) raises ``InvalidArgumentError`` (a
+    ``ValueError`` and ``TypeError``) naming ``name``."""
+    if isinstance(value, np.ndarray) and value.dtype.kind in "fiub":
+        return value
     try:
-        array = np.asarray(action)
+        array = np.asarray(value)
     except (TypeError, ValueError) as exc:
-        raise InvalidArgumentError(f"action must be an array of real numbers, got {action!r}") \
+        raise InvalidArgumentError(f"{name} must be an array of real numbers, got {value!r}") \
             from exc
     if array.dtype.kind not in "fiub":
-        raise InvalidArgumentError(f"action must be an array of real numbers, got {action!r} "
+        raise InvalidArgumentError(f"{name} must be an array of real numbers, got {value!r} "
                                    f"(dtype {array.dtype})")
     return array.astype(np.float64)
+
+
+def as_action(action) -> np.ndarray:
+    """``action`` as a numeric array (see :func:`real_array`)."""
+    return real_array("action", action)
+
+
+def check_seed(seed) -> int | None:
+    """``seed`` as an int >= 0 (a numpy integer too), or None; anything else raises
+    ``InvalidArgumentError`` naming it (where Gymnasium would raise its own ``Error``)."""
+    if seed is None:
+        return None
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, numbers.Integral) or seed < 0:
+        raise InvalidArgumentError(f"seed must be None or an integer in [0, inf), got {seed!r}")
+    return int(seed)
 
 
 class ParticleEnv(gym.Env):
@@ -63,7 +81,9 @@ class ParticleEnv(gym.Env):
         self._renderer = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        self.batch.check_options(options)  # before reseeding: a refused reset changes nothing
+        # both checked before reseeding: a refused reset changes nothing
+        seed = check_seed(seed)
+        self.batch.check_options(options)
         super().reset(seed=seed)
         self.batch.reset_env(0, self.np_random, options)
         if self.render_mode == "human":
@@ -81,8 +101,18 @@ class ParticleEnv(gym.Env):
         return self.batch.get_state(0)
 
     def set_state(self, x, v) -> None:
-        """Set positions x (m) and velocities v (m/s), each (n_particles, dim); validated."""
-        self.batch.set_state(0, x, v)
+        """Set positions x (m) and velocities v (m/s), each (n_particles, dim): finite, x inside
+        the box, every particle's speed |v_i| <= ``batch.speed_limit`` (a faster state would be
+        outside ``observation_space``); checked before anything changes."""
+        xs, vs = real_array("x", x), real_array("v", v)
+        if vs.shape == self.batch.system.v.shape[1:] and np.isfinite(vs).all():
+            speed = np.sqrt((vs * vs).sum(axis=1))
+            limit = self.batch.speed_limit
+            if not (speed <= limit).all():
+                raise InvalidArgumentError(
+                    f"v: every particle's speed must be in [0, {limit:g}] m/s (the speed limit), "
+                    f"got speeds {speed!r}")
+        self.batch.set_state(0, xs, vs)  # shapes, finiteness and the box
 
     def render(self):
         if self.render_mode is None:

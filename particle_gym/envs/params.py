@@ -41,12 +41,12 @@ def _interval(low, high, low_open, high_open) -> str:
 def real(name: str, value, low: float = -math.inf, high: float = math.inf,
          low_open: bool = False, high_open: bool = False) -> float:
     """``value`` as a finite float in the interval, else InvalidArgumentError naming ``name``.
-    Strings and booleans are refused, not converted."""
+    Strings, booleans and complex numbers are refused, not converted; -0.0 is stored as 0.0."""
     interval = _interval(low, high, low_open, high_open)
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
         raise InvalidArgumentError(f"{name} must be a real number in {interval}, got {value!r} "
                                    f"of type {type(value).__name__}")
-    number = float(value)
+    number = float(value) + 0.0  # + 0.0 turns -0.0 into 0.0 (numpy's uniform refuses -0.0 > 0.0)
     if not math.isfinite(number):
         raise InvalidArgumentError(f"{name} must be a finite number in {interval}, got {value!r}")
     too_low = number <= low if low_open else number < low

@@ -140,7 +140,8 @@ class ChainSceneParams(Params):
         if chain_length >= self.box_size[0]:
             raise InvalidArgumentError(
                 f"rest_length * (n_particles - 1) must be < box_size[0] = {self.box_size[0]:g} m "
-                f"so the chain starts straight inside the box, got {chain_length:g} m")
+                f"so the chain starts straight inside the box, got rest_length="
+                f"{self.rest_length!r}, n_particles={self.n_particles!r}: {chain_length:g} m")
 
 
 def chain_scene(params: ChainSceneParams, extra=None, name: str = "chain") -> Scene:

@@ -27,6 +27,7 @@ The class's docstring is the env's documentation page; its ``## Arguments`` sect
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,7 +103,12 @@ class Task:
         return tuple(name for name, _ in (*cls.info, *COMMON_INFO))
 
     def check_options(self, options: dict | None) -> None:
-        """Refuse unknown or bad reset ``options`` before anything changes (``ValueError``)."""
+        """Refuse unknown or bad reset ``options`` before anything changes (``ValueError``): None
+        or a dict whose keys are among ``options``."""
+        if options is not None and not isinstance(options, Mapping):
+            known = ", ".join(repr(o) for o in self.options) or "none"
+            raise InvalidArgumentError(f"options must be None or a dict (keys: {known}), got "
+                                       f"{options!r}")
         if options:
             unknown = sorted(set(options) - set(self.options))
             if unknown:
@@ -172,13 +178,27 @@ class ChainTask(Task):
 
 # --- compiled helpers every task's scoring uses -------------------------------------------------
 
+# m: the collision pass moves a particle behind a wall back onto it, x' = x - ((x - P) . N) N,
+# which in floating point can leave it an ulp of its overshoot outside (when x - P is not exact:
+# a strong push in a small box). A coordinate at most this far outside the box is put exactly on
+# the wall, in the state itself, so state and observation lie inside the box; a deeper one is a
+# fault of the physics and is left for the tests to see.
+WALL_ROUND_OFF = 1e-9
+
+
 @kernel(**LANE_FLAGS)
-def observe_particles(e, x, v, obs) -> int:
-    """Row e of ``obs``: positions, then velocities, particle-major; returns the next column."""
+def observe_particles(e, x, v, obs, lower, upper) -> int:
+    """Row e of ``obs``: positions, then velocities, particle-major; returns the next column.
+    ``lower``, ``upper`` (d,) m: the box; a position within WALL_ROUND_OFF outside it is first
+    moved onto it (in ``x``)."""
     n, d = x.shape[1], x.shape[2]
     j = 0
     for i in range(n):
         for k in range(d):
+            if lower[k] - WALL_ROUND_OFF <= x[e, i, k] < lower[k]:
+                x[e, i, k] = lower[k]
+            elif upper[k] < x[e, i, k] <= upper[k] + WALL_ROUND_OFF:
+                x[e, i, k] = upper[k]
             obs[e, j] = x[e, i, k]
             obs[e, n * d + j] = v[e, i, k]
             j += 1

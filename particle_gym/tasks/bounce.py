@@ -14,8 +14,9 @@ from particle_gym.physics.jit import kernel
 
 @dataclass(frozen=True)
 class BounceParams(Params):
-    target_height: float = arg(1.5, "m", "centre-of-mass height counted as success", low=0.0,
-                               high=1000.0, low_open=True, range_text="(0, box height]")
+    # >= 1 mm keeps reward_height = apex / target_height <= box height / 1 mm <= 1e6
+    target_height: float = arg(1.5, "m", "centre-of-mass height counted as success", low=1e-3,
+                               high=1000.0, range_text="[0.001, box height]")
     start_height: float = arg(0.5, "m", "height the chain is dropped from", low=0.0,
                               high=1000.0, range_text="[0, box height]")
     ctrl_cost_weight: float = arg(0.01, "-", "weight of the control cost", low=0.0, high=1e3)
@@ -30,6 +31,8 @@ class BounceArrays(NamedTuple):
     gravity: float  # m/s^2
     ctrl_cost_weight: float
     reached: np.ndarray  # (num_envs,) bool, the target height was reached this episode
+    lower: np.ndarray  # (d,) m, the box's corners
+    upper: np.ndarray  # (d,) m
 
 
 class ChainBounce(ChainTask):
@@ -103,17 +106,18 @@ class ChainBounce(ChainTask):
     def __init__(self, params, scene, env, num_envs):
         super().__init__(params, scene, env, num_envs)
         box_height = float(scene.upper[1] - scene.lower[1])
-        if not 0.0 < params.target_height <= box_height:
-            raise InvalidArgumentError(f"target_height must be in (0, {box_height:g}] (the box "
+        if not params.target_height <= box_height:
+            raise InvalidArgumentError(f"target_height must be in [0.001, {box_height:g}] (the box "
                                        f"height), got {params.target_height!r}")
-        if not 0.0 <= params.start_height <= box_height:
+        if not params.start_height <= box_height:
             raise InvalidArgumentError(f"start_height must be in [0, {box_height:g}] (the box "
                                        f"height), got {params.start_height!r}")
         mass = scene.model.particles.mass
         self.arrays = BounceArrays(mass / mass.sum(), float(params.target_height), box_height,
                                    float(np.linalg.norm(scene.gravity)),
                                    float(params.ctrl_cost_weight),
-                                   np.zeros(num_envs, dtype=np.bool_))
+                                   np.zeros(num_envs, dtype=np.bool_), scene.lower,
+                                   scene.upper)
 
     @property
     def start_height(self) -> float:
@@ -147,7 +151,7 @@ class ChainBounce(ChainTask):
 def _observe_env(task, e, x, v, obs):
     """Row e of the observation: x, v, then the centre of mass's height y (m) and vertical
     velocity v_y (m/s), and target_height; returns (y, v_y)."""
-    j = observe_particles(e, x, v, obs)
+    j = observe_particles(e, x, v, obs, task.lower, task.upper)
     y = 0.0
     vy = 0.0
     for i in range(x.shape[1]):

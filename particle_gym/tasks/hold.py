@@ -48,6 +48,8 @@ class HoldArrays(NamedTuple):
     wind: np.ndarray  # (d,) N, the gusts' amplitude vector
     omega: float  # rad/s
     t: np.ndarray  # (num_envs,) s, the envs' times (the system's array)
+    lower: np.ndarray  # (d,) m, the box's corners
+    upper: np.ndarray  # (d,) m
 
 
 class ChainHold(ChainTask):
@@ -143,7 +145,8 @@ class ChainHold(ChainTask):
     def _arrays(self, batch):
         p = self.params
         return HoldArrays(self.target, float(p.ctrl_cost_weight), float(p.success_radius),
-                          self._wind, self._omega, batch.system.t)
+                          self._wind, self._omega, batch.system.t, self.scene.lower,
+                          self.scene.upper)
 
     def observe(self, batch):
         _observe(self._arrays(batch), batch.system.x, batch.system.v, batch.obs)
@@ -160,7 +163,7 @@ class ChainHold(ChainTask):
 def _observe_env(task, e, x, v, obs):
     """Row e of the observation; returns (distance (m), wind force along x (N))."""
     d = x.shape[2]
-    j = observe_particles(e, x, v, obs)
+    j = observe_particles(e, x, v, obs, task.lower, task.upper)
     distance2 = 0.0
     gust = math.sin(task.omega * task.t[e])
     for k in range(d):

@@ -21,11 +21,14 @@ class ReachParams(Params):
 
 
 class ReachArrays(NamedTuple):
-    """What the compiled scoring reads: targets (num_envs, d) m and the two weights."""
+    """What the compiled scoring reads: targets (num_envs, d) m, the two weights and the box's
+    corners lower, upper (d,) m."""
 
     target: np.ndarray
     ctrl_cost_weight: float
     success_radius: float
+    lower: np.ndarray
+    upper: np.ndarray
 
 
 class ChainReach(ChainTask):
@@ -164,7 +167,8 @@ class ChainReach(ChainTask):
 
     def _arrays(self):
         p = self.params
-        return ReachArrays(self.target, float(p.ctrl_cost_weight), float(p.success_radius))
+        return ReachArrays(self.target, float(p.ctrl_cost_weight), float(p.success_radius),
+                           self.scene.lower, self.scene.upper)
 
     def observe(self, batch):
         _observe(self._arrays(), batch.system.x, batch.system.v, batch.obs)
@@ -182,7 +186,7 @@ def _observe_env(task, e, x, v, obs) -> float:
     """Row e of the observation: x, v, target, target - x_tail; returns the tail-to-target
     distance |target - x_tail| (m)."""
     d = x.shape[2]
-    j = observe_particles(e, x, v, obs)
+    j = observe_particles(e, x, v, obs, task.lower, task.upper)
     distance2 = 0.0
     for k in range(d):
         offset = task.target[e, k] - x[e, x.shape[1] - 1, k]
