@@ -174,7 +174,7 @@ def test_wrong_types_name_the_parameter(env_id, name, value):
 
 def test_render_mode_refusal_names_it():
     with pytest.raises(ValueError, match="render_mode"):
-        gym.make(REACH, render_mode="png")
+        make(REACH, render_mode="png")
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -236,7 +236,7 @@ def _edges(env_id):
     """(name, value) of every bounded real argument of the env at its lowest and highest
     accepted value (an open end nudged inside by one ulp; an open 0 by 1e-9)."""
     cases = []
-    for field in _fields(env_id):
+    for field in arg_fields(env_id):
         meta = field.metadata["arg"]
         if meta.bounds is None:
             continue
@@ -249,7 +249,7 @@ def _edges(env_id):
     return cases
 
 
-def _fields(env_id):
+def arg_fields(env_id):
     """The argument fields of the env (scene, env, task)."""
     batch = Batch(gym.spec(env_id).kwargs["task"], 1, {})
     return [f for part in (batch.scene_params, batch.env_params, batch.task_params)
@@ -303,7 +303,7 @@ def test_ranges_are_documented(env_id):
     doc = gym.spec(env_id).kwargs["task"]
     module, name = doc.split(":")
     doc = getattr(__import__(module, fromlist=[name]), name).__doc__
-    for f in _fields(env_id):
+    for f in arg_fields(env_id):
         row = next(line for line in doc.splitlines() if line.strip().startswith(f"| {f.name} "))
         assert f.metadata["arg"].range_text in row, row
 

@@ -113,7 +113,7 @@ class Task:
             unknown = sorted(set(options) - set(self.options))
             if unknown:
                 known = ", ".join(repr(o) for o in self.options) or "none"
-                raise InvalidArgumentError(f"unknown reset option(s) {unknown}; "
+                raise InvalidArgumentError(f"options has unknown key(s) {unknown}; "
                                            f"{type(self).__name__} accepts {known}")
 
     def reset_env(self, env: int, rng: np.random.Generator, options: dict | None,
