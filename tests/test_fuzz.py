@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 
 import numpy as np
 import pytest
@@ -38,6 +39,9 @@ from test_faults import (
 
 FUZZ = settings(max_examples=100, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+
+# how a refusal states a range: an interval "[0, 1]", "(0, 1000]", or a list of choices
+RANGE = re.compile(r"[\[(][^\])]*,[^\])]*[\])]|one of")
 
 # wrong-typed values: never a number, some never anything an argument accepts
 WRONG_TYPES = st.one_of(
@@ -208,6 +212,11 @@ def fuzz(env_id, data) -> None:
         env = make(env_id, **kwargs)
     except Exception as exc:  # noqa: BLE001
         refused(exc, *kwargs)
+        if bad is not None and str(exc).startswith(bad):
+            # the refusal of the bad value itself states it and the valid range
+            assert repr(kwargs[bad]) in str(exc) or str(kwargs[bad]) in str(exc), str(exc)
+            assert RANGE.search(str(exc)), f"no range in: {exc}"
+            event("refused: the bad value, stated")
         event("refused")
         return
     event("accepted")
