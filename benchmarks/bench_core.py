@@ -2,7 +2,7 @@
 
 Run: ``python benchmarks/bench_core.py`` (about 2-3 minutes; ``--quick``: well under a minute).
 
-The scene (issue 2's benchmark): a 2-D chain of 10 particles (0.1 kg) joined by 9 damped springs
+The scene: a 2-D chain of 10 particles (0.1 kg) joined by 9 damped springs
 (k_s = 100 N/m, k_d = 0.5 N s/m, rest 0.2 m), gravity 9.81 m/s^2, drag 0.05 N s/m, the 4 walls of
 a 2 m x 2 m box (k_r = 0.8), a random constant control force, h = 0.01 s. Each system starts
 at 1 m height with random velocities of up to 2 m/s, so it falls and bounces off the walls.
@@ -76,7 +76,7 @@ def initial_state(model, num_envs: int, seed: int = 0):
 class NumpySystem:
     """The particle step vectorised over (num_envs, n, d) numpy arrays, from the formulas.
 
-    Same model, same integrator definitions (the textbook ones of issue 2), same collision rule,
+    Same model, same integrator definitions (the textbook ones), same collision rule,
     but none of the compiled kernels. ``x, v, ctrl``: (num_envs, n, d); ``t``: (num_envs,).
     """
 

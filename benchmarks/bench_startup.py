@@ -1,6 +1,6 @@
 """Start-up time: import + first gym.make + reset + step, with a cold and a warm numba cache.
 
-Run: ``python benchmarks/bench_startup.py`` (about 1-2 minutes; ``--quick``: one repetition).
+Run: ``python benchmarks/bench_startup.py`` (about 2-3 minutes; ``--quick``: one repetition).
 
 Each measurement is a fresh Python subprocess that times, with ``time.perf_counter``:
 ``import gymnasium, particle_gym`` -> ``gym.make(env_id)`` (or ``gym.make_vec(env_id, num_envs)``)
@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one repetition, single env only")
     ap.add_argument("--env-id", default="particle_gym/ChainReach-v0")
-    ap.add_argument("--repeats", type=int, default=2, help="cold/warm pairs per scenario")
+    ap.add_argument("--repeats", type=int, default=3, help="cold/warm pairs per scenario")
     ap.add_argument("--vector", type=int, default=256,
                     help="num_envs of the gym.make_vec scenario (0: skip it)")
     args = ap.parse_args(argv)
@@ -100,9 +100,19 @@ def main(argv=None) -> int:
             rows.append([label, cache_state, *cells])
     print_table(["scenario", "numba cache", *PHASES], rows)
     print()
-    warm = [r for r in rows if r[0] == "gym.make" and r[1] == "warm"][0]
-    print(f"warm gym.make path, in-process (import + make + reset + step): "
-          f"{warm[-2].split()[0]} s; whole process: {warm[-1].split()[0]} s (target: about 1 s)")
+    def median(label, cache_state, phase):
+        row = next(r for r in rows if r[0] == label and r[1] == cache_state)
+        return float(row[2 + PHASES.index(phase)].split()[0])
+
+    # the start-up targets: cold figures in-process (import to first step), warm the whole process
+    checks = [("gym.make", "cold", "in-process", 6.0)]
+    if args.vector:
+        checks.append((f"gym.make_vec({args.vector})", "cold", "in-process", 10.0))
+    checks.append(("gym.make", "warm", "total", 0.75))
+    for label, cache_state, phase, bar in checks:
+        value = median(label, cache_state, phase)
+        print(f"{cache_state} {label} + reset + step, {phase}: {value:.2f} s "
+              f"(bar <= {bar} s: {'met' if value <= bar else 'NOT MET'})")
     print(f"load average at end: {load_average()}")
     return 0
 

@@ -1,8 +1,6 @@
 """Batch threads under load: serial vs threaded vs an online chooser (``AutoThreads``).
 
-Run: ``python benchmarks/bench_threads.py`` (about 1 minute per threading layer;
-``--quick``: about 20 s). ``--layers default omp omp:passive workqueue tbb ...`` runs the same
-table once per numba threading layer (or OpenMP setting); see ``LAYERS``.
+Run: ``python benchmarks/bench_threads.py`` (about 1 minute; ``--quick``: about 20 s).
 
 The vector env ``--env-id`` (default ``particle_gym/ChainReach-v0``) at the heavy setting
 (``n_particles=10, integrator="rk4", substeps=10``) and ``--num-envs`` (1024), under these
@@ -20,20 +18,17 @@ calibrated once per condition; the order rotates from round to round), ``--repea
 per condition:
 
 * ``serial``: ``gym.make_vec(..., parallel=False)``;
-* ``threaded``: ``parallel=True`` (numba ``prange`` over blocks of 64 envs);
-* ``auto``: :class:`particle_gym.autothreads.AutoThreads` choosing, call by call, between the
-  ``step`` of a serial and of a threaded env made alike and stepped with the same actions. The
-  two give bitwise the same results from the same state; here each is stepped only when chosen,
-  so their states drift apart (each remains a valid rollout; the step's cost barely depends on
-  the state). One chooser lives through all conditions, as it would through changes of load.
+* ``threaded``: ``parallel=True`` (a Python thread per core, each stepping its share of the
+  blocks of 64 envs in the same compiled, GIL-releasing function);
+* ``auto``: ``parallel="auto"``, the default: the env times its serial and threaded paths while
+  running (:class:`particle_gym.autothreads.AutoThreads`) and keeps the faster. One env lives
+  through all conditions, as it would through changes of load.
 
 Reported per condition: env-steps/s (best round, median beside it), the chooser's share of
 threaded calls, its switches and the time its re-probes lost, and the median over the rounds of
 ``auto / max(serial, threaded)`` within the round (target >= 0.9): on a shared machine the load
 changes from second to second, and a ratio inside one round is steadier than a ratio of bests.
-Each layer runs in its own worker process, because numba's threading layer is chosen once per
-process; ``tbb`` is found through ``LD_LIBRARY_PATH``
-(``<prefix>/lib``, where ``pip install tbb`` puts ``libtbb.so.12``).
+The three run in one worker process, started for the run.
 """
 
 from __future__ import annotations
@@ -52,16 +47,6 @@ from _common import calibrate, fmt_rate, load_average, machine_header, print_tab
 
 HEAVY = dict(n_particles=10, integrator="rk4", substeps=10)
 CONDITIONS = ("quiet", "hog", "torch1", "torch2")
-# name -> environment of the worker process (numba threading layer, OpenMP settings)
-LAYERS = {
-    "default": {},
-    "omp": {"NUMBA_THREADING_LAYER": "omp"},
-    "omp:passive": {"NUMBA_THREADING_LAYER": "omp", "OMP_WAIT_POLICY": "PASSIVE"},
-    "omp:active": {"NUMBA_THREADING_LAYER": "omp", "OMP_WAIT_POLICY": "ACTIVE"},
-    "omp:spin0": {"NUMBA_THREADING_LAYER": "omp", "GOMP_SPINCOUNT": "0"},
-    "workqueue": {"NUMBA_THREADING_LAYER": "workqueue"},
-    "tbb": {"NUMBA_THREADING_LAYER": "tbb"},
-}
 TARGET = 0.9
 
 
@@ -108,20 +93,17 @@ class Load:
 def worker(args) -> None:
     """Time the three ways under each condition; print one JSON line per condition."""
     import gymnasium as gym
-    import numba
     import numpy as np
 
     import particle_gym  # noqa: F401
-    from particle_gym.autothreads import THREADED, AutoThreads
+    from particle_gym.autothreads import THREADED
 
     def make(parallel):
         envs = gym.make_vec(args.env_id, num_envs=args.num_envs, parallel=parallel, **HEAVY)
         envs.reset(seed=0)
         return envs
 
-    serial, threaded = make(False), make(True)
-    auto_serial, auto_threaded = make(False), make(True)
-    chooser = AutoThreads(auto_serial.step, auto_threaded.step)
+    serial, threaded, auto = make(False), make(True), make("auto")
     rng = np.random.default_rng(0)
     space = serial.single_action_space
     actions = rng.uniform(space.low, space.high,
@@ -141,10 +123,10 @@ def worker(args) -> None:
 
         return run
 
-    runs = [runner(serial.step), runner(threaded.step), runner(chooser)]
-    for env in (serial, threaded, auto_serial, auto_threaded):  # bind / load the kernels
+    runs = [runner(serial.step), runner(threaded.step), runner(auto.step)]
+    for env in (serial, threaded, auto):  # bind / load the kernels
         env.step(actions[0])
-    layer = numba.threading_layer()
+    chooser = auto.unwrapped.batch.step_runner.chooser
     for condition in args.conditions:
         with Load(condition):
             load_start = load_average()
@@ -161,7 +143,7 @@ def worker(args) -> None:
         calls = {p: after["calls"][p] - before["calls"][p] for p in after["calls"]}
         seconds = sum(after["seconds"].values()) - sum(before["seconds"].values())
         print(json.dumps({
-            "condition": condition, "layer": layer, "load": load_start,
+            "condition": condition, "load": load_start,
             "rounds": rounds,
             "threaded_share": calls[THREADED] / max(1, sum(calls.values())),
             "switches": after["switches"] - before["switches"],
@@ -172,21 +154,15 @@ def worker(args) -> None:
 # --- driver: one worker per layer, the tables -----------------------------------------------
 
 
-def run_worker(name: str, args) -> list[dict]:
-    env = dict(os.environ)
-    env.update(LAYERS[name])
-    if env.get("NUMBA_THREADING_LAYER") == "tbb":
-        lib = os.path.join(sys.prefix, "lib")
-        env["LD_LIBRARY_PATH"] = os.pathsep.join(
-            p for p in (lib, env.get("LD_LIBRARY_PATH")) if p)
+def run_worker(args) -> list[dict]:
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", "--env-id", args.env_id,
            "--num-envs", str(args.num_envs), "--target-s", str(args.target_s),
            "--repeats", str(args.repeats), "--conditions", *args.conditions]
-    print(f"  layer {name}: running (load {load_average()})", file=sys.stderr, flush=True)
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    print(f"  running (load {load_average()})", file=sys.stderr, flush=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if proc.returncode != 0:
-        print(f"  layer {name} failed: {proc.stderr.strip().splitlines()[-1:]}",
-              file=sys.stderr, flush=True)
+        print(f"  worker failed: {proc.stderr.strip().splitlines()[-1:]}", file=sys.stderr,
+              flush=True)
         return []
     return [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
 
@@ -199,7 +175,6 @@ def main(argv=None) -> int:
     ap.add_argument("--target-s", type=float, default=0.25, help="seconds per timed run")
     ap.add_argument("--repeats", type=int, default=11, help="rounds per condition")
     ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=CONDITIONS)
-    ap.add_argument("--layers", nargs="+", default=["default"], choices=list(LAYERS))
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.quick:
@@ -214,38 +189,36 @@ def main(argv=None) -> int:
             print(f"  torch is not installed: conditions {skipped} skipped", file=sys.stderr)
 
     print("# bench_threads: batch threads under load (serial / threaded / auto)")
-    print(machine_header(("numpy", "numba", "gymnasium", "torch", "tbb")))
+    print(machine_header(("numpy", "numba", "gymnasium", "torch")))
     print(f"command: python benchmarks/bench_threads.py "
           f"{' '.join(sys.argv[1:] if argv is None else argv)}")
     print(f"env: {args.env_id}, num_envs {args.num_envs}, {HEAVY}; protocol: {args.repeats} "
           f"rounds of serial, threaded, auto, each ~{args.target_s} s, per condition")
     print()
-    header = ["layer", "condition", "load avg (1 min)", "serial", "threaded", "auto",
+    header = ["condition", "load avg (1 min)", "serial", "threaded", "auto",
               "auto: threaded calls", "switches", "re-probe loss", "auto / max (best)",
               "auto / max (rounds)", "target"]
     rows = []
     worst = None
-    for name in args.layers:
-        for r in run_worker(name, args):
-            columns = list(zip(*r["rounds"], strict=True))  # serial, threaded, auto
-            s, t, a = (max(col) for col in columns)
-            sm, tm, am = (statistics.median(col) for col in columns)
-            # per round: auto against the better of the two timed just before it
-            ratio = statistics.median(ra / max(rs, rt) for rs, rt, ra in r["rounds"])
-            worst = ratio if worst is None else min(worst, ratio)
-            label = name if name == r["layer"] else f"{name} ({r['layer']})"
-            rows.append([label, r["condition"], r["load"].split(",")[0],
-                         f"{fmt_rate(s)} ({fmt_rate(sm)})", f"{fmt_rate(t)} ({fmt_rate(tm)})",
-                         f"{fmt_rate(a)} ({fmt_rate(am)})", f"{100 * r['threaded_share']:.0f} %",
-                         str(r["switches"]), f"{100 * r['lost_fraction']:.1f} %",
-                         f"{a / max(s, t):.2f}", f"{ratio:.2f}",
-                         "met" if ratio >= TARGET else "NOT MET"])
+    for r in run_worker(args):
+        columns = list(zip(*r["rounds"], strict=True))  # serial, threaded, auto
+        s, t, a = (max(col) for col in columns)
+        sm, tm, am = (statistics.median(col) for col in columns)
+        # per round: auto against the better of the two timed just before it
+        ratio = statistics.median(ra / max(rs, rt) for rs, rt, ra in r["rounds"])
+        worst = ratio if worst is None else min(worst, ratio)
+        rows.append([r["condition"], r["load"].split(",")[0],
+                     f"{fmt_rate(s)} ({fmt_rate(sm)})", f"{fmt_rate(t)} ({fmt_rate(tm)})",
+                     f"{fmt_rate(a)} ({fmt_rate(am)})", f"{100 * r['threaded_share']:.0f} %",
+                     str(r["switches"]), f"{100 * r['lost_fraction']:.1f} %",
+                     f"{a / max(s, t):.2f}", f"{ratio:.2f}",
+                     "met" if ratio >= TARGET else "NOT MET"])
     print_table(header, rows)
     print()
     print("env-steps/s = num_envs x vector steps/s, best run (median). auto / max (best): of "
           "the best runs; auto / max (rounds): median over the rounds of auto / max(serial, "
           "threaded) within the round (the three run back to back), the figure the target is "
-          "judged on. auto: threaded calls = share of the chooser's calls on the threaded env; "
+          "judged on. auto: threaded calls = share of the auto env's steps on its threaded path; "
           "re-probe loss = time its re-probes cost against staying on its path, as a share of "
           "its time (AutoThreads.stats).")
     print(f"load average at end: {load_average()}")

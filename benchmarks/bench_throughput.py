@@ -2,7 +2,7 @@
 
 Run: ``python benchmarks/bench_throughput.py`` (about 1-2 minutes; ``--quick``: ~20 s).
 
-Side by side in one run (issue 4's Speed section):
+Side by side in one run:
 
 * ours (``--env-id``, default ``particle_gym/ChainReach-v0``) through ``gym.make`` with its default
   wrappers (TimeLimit, OrderEnforcing, PassiveEnvChecker), at the default settings and at the

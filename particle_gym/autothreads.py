@@ -31,88 +31,23 @@ Schedule (all times are wall-clock seconds of one call):
    last time (load arrived); over a run the probes cost at most about ``overhead`` of the time
    (plus the misjudged part of one round).
 
-**Fork.** GNU OpenMP (numba's ``omp`` layer, its default on Linux when no TBB is found) does
-not survive ``fork()``: a forked child of a process that has started the layer is killed with
-SIGTERM the moment it runs a parallel kernel, and a child of that child hangs. On fork this
-module asks numba (if imported, without importing it) whether its threading layer was started
-and which one it is; in a child of a process whose ``omp`` (or unknown) layer was started,
-:func:`threads_unsafe_after_fork` is True and every :class:`AutoThreads`, those inherited and
-those made later, runs serially only (``reason`` says why).
+**Fork.** The threaded path's workers are Python threads (``physics.threads``); a forked
+child has none of them and starts its own, so a chooser inherited through ``fork()`` goes on
+working (tests/test_threads_fork.py).
 
 The module needs neither numba nor numpy; its clock can be injected for tests.
 """
 
 from __future__ import annotations
 
-import os
 import statistics
-import sys
 import time
-import weakref
 from collections import deque
 from collections.abc import Callable
 
 SERIAL = "serial"
 THREADED = "threaded"
 _PATHS = (SERIAL, THREADED)
-
-# numba threading layers whose parallel kernels run in a forked child (measured with numba
-# 0.68.1, tests/test_threads_fork.py): workqueue and tbb do; GNU OpenMP ("omp") kills the child
-# (SIGTERM) or, a fork deeper, hangs it.
-FORK_SAFE_LAYERS = frozenset({"tbb", "workqueue"})
-
-# --- fork ----------------------------------------------------------------------------------
-
-_unsafe_after_fork = False  # set in a forked child whose parent had started an unsafe layer
-_pending_unsafe = False  # the parent's verdict, taken just before fork()
-_instances: weakref.WeakSet[AutoThreads] = weakref.WeakSet()
-
-
-def _numba_threads_started() -> tuple[bool, str | None]:
-    """(started, layer name) of numba's threading layer in this process, without importing
-    numba: a process that has not imported numba's parallel module has no threads. Reads two
-    private module globals of numba (``_is_initialized``, ``_threading_layer``); if they are
-    missing (another numba version), the layer counts as started and unknown."""
-    parallel = sys.modules.get("numba.np.ufunc.parallel")
-    if parallel is None:
-        return False, None
-    started = bool(getattr(parallel, "_is_initialized", True))
-    layer = getattr(parallel, "_threading_layer", None)
-    return started, layer if isinstance(layer, str) else None
-
-
-def _threads_unsafe_to_inherit() -> bool:
-    """True if a child forked now could not run threads: an unsafe layer has been started here,
-    or this process is itself such a child (the layer's state is inherited by its children)."""
-    if _unsafe_after_fork:
-        return True
-    started, layer = _numba_threads_started()
-    return started and layer not in FORK_SAFE_LAYERS
-
-
-def _before_fork() -> None:
-    global _pending_unsafe
-    _pending_unsafe = _threads_unsafe_to_inherit()
-
-
-def _after_fork_in_child() -> None:
-    global _unsafe_after_fork
-    if _pending_unsafe:
-        _unsafe_after_fork = True
-        for chooser in list(_instances):
-            chooser._pin_serial("forked from a process running threads that do not survive fork")
-
-
-if hasattr(os, "register_at_fork"):  # POSIX
-    os.register_at_fork(before=_before_fork, after_in_child=_after_fork_in_child)
-
-
-def threads_unsafe_after_fork() -> bool:
-    """True in a process forked (at any depth) from one that had started numba's threading
-    layer with a layer that does not survive fork (``omp``, or one this module cannot name):
-    a parallel kernel run here would kill (direct child) or hang (grandchild) the process."""
-    return _unsafe_after_fork
-
 
 # --- the chooser ----------------------------------------------------------------------------
 
@@ -131,7 +66,7 @@ class AutoThreads:
         window: recent calls of the current path whose median is its time, >= 1.
         min_interval: calls of the current path between two rounds, >= 1.
         clock: seconds, monotonic (``time.perf_counter``; inject a fake one in tests).
-        allow_threads: False pins the serial path from the start (as after an unsafe fork).
+        allow_threads: False pins the serial path from the start.
 
     Attributes read for reporting: :attr:`current`, :attr:`reason`, :meth:`rates`,
     :meth:`stats`.
@@ -174,12 +109,10 @@ class AutoThreads:
         self._seconds = {SERIAL: 0.0, THREADED: 0.0}
         self._rounds = self._switches = 0
         self._lost = 0.0  # s the rounds cost against running the winner
-        if not allow_threads or _unsafe_after_fork:
-            self._pin_serial("threads disabled" if not allow_threads else
-                             "forked from a process running threads that do not survive fork")
+        if not allow_threads:
+            self._pin_serial("threads disabled")
         else:
             self._start_round(first=True)
-        _instances.add(self)
 
     # --- calling -------------------------------------------------------------------------
 

@@ -6,14 +6,9 @@ take no real time; noise comes from a seeded generator.
 
 from __future__ import annotations
 
-import os
-import sys
-import types
-
 import numpy as np
 import pytest
 
-from particle_gym import autothreads
 from particle_gym.autothreads import SERIAL, THREADED, AutoThreads
 
 
@@ -212,59 +207,3 @@ def test_bad_arguments_raise(kwargs, message):
 def test_not_callable_raises():
     with pytest.raises(ValueError, match="threaded must be callable"):
         AutoThreads(lambda: None, 3)
-
-
-# --- fork: a fake numba layer, a real fork ----------------------------------------------------
-
-
-def _in_child(check) -> str:
-    """Run ``check()`` (returning a short str) in a forked child, and its grandchild; returns
-    'child|grandchild'."""
-    r, w = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # child
-        try:
-            os.close(r)
-            out = check()
-            r2, w2 = os.pipe()
-            pid2 = os.fork()
-            if pid2 == 0:  # grandchild
-                os.close(r2)
-                os.write(w2, check().encode())
-                os._exit(0)
-            os.close(w2)
-            out += "|" + os.read(r2, 100).decode()
-            os.waitpid(pid2, 0)
-            os.write(w, out.encode())
-        finally:
-            os._exit(0)
-    os.close(w)
-    out = os.read(r, 200).decode()
-    os.waitpid(pid, 0)
-    return out
-
-
-@pytest.mark.skipif(not hasattr(os, "fork"), reason="POSIX fork")
-@pytest.mark.parametrize(("started", "layer", "unsafe"), [
-    (True, "omp", True), (True, None, True), (True, "tbb", False), (True, "workqueue", False),
-    (False, None, False)])
-def test_fork_pins_serial_after_an_unsafe_layer(monkeypatch, started, layer, unsafe):
-    fake_numba = types.SimpleNamespace(_is_initialized=started, _threading_layer=layer)
-    monkeypatch.setitem(sys.modules, "numba.np.ufunc.parallel", fake_numba)
-    fake = FakeSteps(1.0, 0.5)
-    inherited = fake.chooser()
-    run_calls(inherited, 20)
-    assert inherited.current == THREADED
-
-    def check():
-        fresh = fake.chooser()
-        fake.ran.clear()
-        run_calls(inherited, 30)
-        run_calls(fresh, 30)
-        pinned = set(fake.ran) == {SERIAL}
-        return f"{autothreads.threads_unsafe_after_fork()},{pinned}"
-
-    expected = f"{unsafe},{unsafe}"
-    assert _in_child(check) == f"{expected}|{expected}"
-    assert not autothreads.threads_unsafe_after_fork()  # the parent is unchanged
-    assert inherited.current == THREADED

@@ -1,4 +1,4 @@
-"""The single chain envs (issue 3), through the public API only.
+"""The single chain envs, through the public API only.
 
 Everything here goes through ``gym.make``, ``reset``, ``step`` and ``env.unwrapped.get_state`` /
 ``set_state``, for every registered id (``particle_gym.ENVS``). The physics is pinned to things
@@ -77,7 +77,7 @@ def params(env):
 
 
 def box_bounds(p):
-    """(lower, upper) (d,) of the box: [-w/2, w/2] on x (and z), [0, h] on y (issue 3)."""
+    """(lower, upper) (d,) of the box: [-w/2, w/2] on x (and z), [0, h] on y."""
     size = np.asarray(p.box_size, dtype=np.float64)
     lower, upper = -size / 2.0, size / 2.0
     lower[1], upper[1] = 0.0, size[1]

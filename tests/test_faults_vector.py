@@ -127,6 +127,17 @@ def test_set_state_refuses_a_speed_above_the_divergence_bound():
     assert_same_states(states(vec), before)
 
 
+def test_the_single_env_refuses_the_same_too_fast_state():
+    env = gym.make(REACH).unwrapped
+    env.reset(seed=0)
+    x, v = env.get_state()
+    fast = np.zeros_like(v)
+    fast[1, 0] = 1.01 * env.batch.speed_limit
+    with pytest.raises(ValueError, match="speed_limit"):
+        env.set_state(x, fast)
+    assert same_bits(env.get_state()[1], v)
+
+
 def test_a_state_just_inside_the_speed_bound_is_accepted_and_observed_inside_the_space():
     vec = make()
     limit = vec.unwrapped.batch.speed_limit

@@ -1,4 +1,4 @@
-"""ModelBuilder / ParticleSystem validation: every bad input of issue 2 is a ValueError that names
+"""ModelBuilder / ParticleSystem validation: every bad input is a ValueError that names
 the parameter, the valid range and the value; good input builds a frozen, minimal Model."""
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Pixel positions are found from the frame itself: the box interior is the only pure-white region
 (``BACKGROUND_COLOUR``), so its bounding box gives the world-to-pixel map independently of the
-renderer's own transform. The box spans [-w/2, w/2] on x and [0, h] on y (issue 3).
+renderer's own transform. The box spans [-w/2, w/2] on x and [0, h] on y.
 """
 
 from __future__ import annotations

@@ -21,9 +21,9 @@ from gymnasium.vector import AutoresetMode
 
 from particle_gym import rllib as pg_rllib
 from particle_gym.envs import ParticleEnv, ParticleVectorEnv
+from particle_gym.rllib import EnvCreator, check_env_runners, default_parallel
 from particle_gym.tasks.bounce import ChainBounce
 from particle_gym.tasks.reach import ChainReach
-from particle_gym.rllib import EnvCreator, check_env_runners, default_parallel
 
 REACH = "particle_gym/ChainReach-v0"
 BOUNCE = "particle_gym/ChainBounce-v0"

@@ -1,4 +1,4 @@
-"""The stability battery (issue 6): hard scenes neither explode nor lie.
+"""The stability battery: hard scenes neither explode nor lie.
 
 1. thresholds of h*omega on a linear two-particle spring; 2. substeps="auto" is stable from
 ks/m = 1e2 to 1e8 and mass ratios 1 to 1e3; 3. long hanging chains match their static

@@ -1,14 +1,13 @@
 """A process that has stepped a threaded vector env can fork, and its children can step envs.
 
 Users fork workers after using the package (``multiprocessing`` with the ``fork`` start method,
-the default on Linux before Python 3.14; SB3's ``SubprocVecEnv(start_method="fork")``). With
-numba's GNU OpenMP threading layer a forked child that runs a parallel kernel is killed by
-SIGTERM, without an exception, and a child of that child hangs. Each scenario runs in a fresh
-interpreter (the threading layer is started once per process) that steps a ``parallel=True``
-vector env, forks, and reports how the child ended and whether its observations equal those of
-a serial env. Numba's threading layer is whatever the machine gives (``NUMBA_THREADING_LAYER``
-is passed through). About a second per scenario with the kernels cached; a hung child
-costs its timeout (20 s for a grandchild).
+the default on Linux before Python 3.14; SB3's ``SubprocVecEnv(start_method="fork")``). A
+threading layer such as GNU OpenMP does not survive that: a forked child that runs a parallel
+kernel is killed by SIGTERM without an exception, and a child of that child hangs. The package's
+threads are Python threads, which a child starts afresh. Each scenario runs in a fresh
+interpreter that steps a ``parallel=True`` vector env, forks, and reports how the child ended
+and whether its observations equal those of a serial env. About a second per scenario with the
+kernels cached; a hung child costs its timeout (20 s for a grandchild).
 """
 
 from __future__ import annotations

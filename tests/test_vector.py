@@ -1,4 +1,4 @@
-"""The native vector envs (issue 4), pinned to N single envs through the public API.
+"""The native vector envs, pinned to N single envs through the public API.
 
 The reference for ``gym.make_vec(env_id, num_envs=N)`` is N envs ``gym.make(env_id)`` reset with
 seeds s, s+1, ..., s+N-1 and fed the same actions, with Gymnasium's autoreset semantics written

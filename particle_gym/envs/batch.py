@@ -137,7 +137,7 @@ class Batch:
                                           scene.actuated, float(p.max_force),
                                           float(self.speed_limit),
                                           float(self.task.energy_slack()))
-        self._step_call = self._score_call = None  # bound at the first step (_bind)
+        self._step_call = self._score_call = self.step_runner = None  # bound at the first step
 
     @property
     def parallel(self) -> bool:
@@ -154,19 +154,22 @@ class Batch:
         """
         sys = self.system
         code = INTEGRATORS[sys.integrator].code
-        # one argument tuple per part of the workspace (one part unless the system has threads)
-        self._step_calls = [(sys.model, sys.state, self.config, self.buffers, part, code,
-                             sys.lane_width, self.scene.dim) for part in sys.parts]
-        self._step_args = self._step_calls[0]
+
+        def args(part):  # the whole workspace, or one part of it for a thread
+            return (sys.model, sys.state, self.config, self.buffers, part, code, sys.lane_width,
+                    self.scene.dim)
+
         what = f"{type(self.task).__name__}: {sys.describe()}"
-        self._step_call = bind(env_step.env_step, self._step_args, (5, 6, 7), what=what)
+        self._step_call = bind(env_step.env_step, args(sys.work), (5, 6, 7), what=what)
+        # every part checks the whole action first, so all refuse or none does
+        self.step_runner = sys.runner(self._step_call, args, combine=all)
         score, self._score_args = self.task.scoring(self)
         self._score_call = bind(score, self._score_args, what=what)
 
     def __getstate__(self):
         # compiled entry points do not pickle: drop them, the next step binds them again
         state = self.__dict__.copy()
-        state["_step_call"] = state["_score_call"] = None
+        state["_step_call"] = state["_score_call"] = state["_run_step"] = None
         return state
 
     # --- reset -------------------------------------------------------------------------------
@@ -214,12 +217,7 @@ class Batch:
             self.buffers.action[...] = a
         if self._step_call is None:
             self._bind()
-        threads = self.system.threads
-        if threads is None:
-            finite = self._step_call(*self._step_args)
-        else:  # every part checks the whole action first, so all refuse or none does
-            finite = all(threads.run(self._step_call, self._step_calls))
-        if not finite:
+        if not self.step_runner():
             raise ValueError(f"action must be finite, got {action!r}")
         self._score_call(*self._score_args)
 
@@ -249,7 +247,10 @@ class Batch:
         return self.system.x[env].copy(), self.system.v[env].copy()
 
     def set_state(self, env: int, x, v) -> None:
-        """Set env ``env``'s particles; x, v (n, d) finite, x inside the box (checked first)."""
+        """Set env ``env``'s particles and restart its energy budget. x (n, d) m, finite and
+        inside the box; v (n, d) m/s, finite, every particle's speed ``|v_i| <= speed_limit``
+        (a faster state is one the divergence guard calls diverged, and outside the observation
+        space). Everything is checked before anything is written."""
         shape = self.system.x.shape[1:]
         xs = np.asarray(x, dtype=np.float64)
         vs = np.asarray(v, dtype=np.float64)
@@ -261,6 +262,13 @@ class Batch:
         lo, hi = self.scene.lower, self.scene.upper
         if np.any(xs < lo) or np.any(xs > hi):
             raise ValueError(f"x must lie inside the box [{lo}, {hi}] m, got {xs!r}")
+        # the guard's test per particle: |v_i|^2 <= speed_limit^2
+        too_fast = np.flatnonzero(~((vs * vs).sum(axis=1) <= self.speed_limit ** 2))
+        if too_fast.size:
+            i = int(too_fast[0])
+            raise ValueError(f"v: every particle's speed must be <= speed_limit = "
+                             f"{self.speed_limit:g} m/s, got {np.linalg.norm(vs[i]):g} m/s for "
+                             f"particle {i} (particles {too_fast.tolist()} too fast)")
         self.system.x[env] = xs
         self.system.v[env] = vs
         self._restart_energy_budget(env)

@@ -105,14 +105,7 @@ class ParticleEnv(gym.Env):
         the box, every particle's speed |v_i| <= ``batch.speed_limit`` (a faster state would be
         outside ``observation_space``); checked before anything changes."""
         xs, vs = real_array("x", x), real_array("v", v)
-        if vs.shape == self.batch.system.v.shape[1:] and np.isfinite(vs).all():
-            speed = np.sqrt((vs * vs).sum(axis=1))
-            limit = self.batch.speed_limit
-            if not (speed <= limit).all():
-                raise InvalidArgumentError(
-                    f"v: every particle's speed must be in [0, {limit:g}] m/s (the speed limit), "
-                    f"got speeds {speed!r}")
-        self.batch.set_state(0, xs, vs)  # shapes, finiteness and the box
+        self.batch.set_state(0, xs, vs)  # shapes, finiteness, the box, speeds
 
     def render(self):
         if self.render_mode is None:

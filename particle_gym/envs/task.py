@@ -187,18 +187,25 @@ WALL_ROUND_OFF = 1e-9
 
 
 @kernel(**LANE_FLAGS)
-def observe_particles(e, x, v, obs, lower, upper) -> int:
-    """Row e of ``obs``: positions, then velocities, particle-major; returns the next column.
-    ``lower``, ``upper`` (d,) m: the box; a position within WALL_ROUND_OFF outside it is first
-    moved onto it (in ``x``)."""
+def snap_onto_box(e, x, lower, upper) -> None:
+    """Put every coordinate of env e's positions ``x`` (num_envs, n, d) m that lies at most
+    WALL_ROUND_OFF outside the box ``lower``, ``upper`` (d,) m exactly onto the box face."""
     n, d = x.shape[1], x.shape[2]
-    j = 0
     for i in range(n):
         for k in range(d):
             if lower[k] - WALL_ROUND_OFF <= x[e, i, k] < lower[k]:
                 x[e, i, k] = lower[k]
             elif upper[k] < x[e, i, k] <= upper[k] + WALL_ROUND_OFF:
                 x[e, i, k] = upper[k]
+
+
+@kernel(**LANE_FLAGS)
+def observe_particles(e, x, v, obs) -> int:
+    """Row e of ``obs``: positions, then velocities, particle-major; returns the next column."""
+    n, d = x.shape[1], x.shape[2]
+    j = 0
+    for i in range(n):
+        for k in range(d):
             obs[e, j] = x[e, i, k]
             obs[e, n * d + j] = v[e, i, k]
             j += 1

@@ -25,7 +25,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from particle_gym.envs.batch import RENDER_MODES, Batch
-from particle_gym.envs.env import as_action, check_render_mode
+from particle_gym.envs.env import as_action, check_render_mode, real_array
 from particle_gym.envs.params import InvalidArgumentError, integer
 
 
@@ -243,20 +243,7 @@ class ParticleVectorEnv(VectorEnv):
         state is one the divergence guard calls diverged, and outside ``observation_space``).
         Everything is checked before anything is written: a refused call changes nothing.
         """
-        env = self._env_index(env_index)
-        vs = np.asarray(v, dtype=np.float64)
-        limit = self.batch.speed_limit
-        if vs.shape == self.batch.system.v.shape[1:] and np.isfinite(vs).all():
-            # the guard's test, |v_i|^2 <= speed_limit^2 per particle (shape and finiteness are
-            # the batch's checks, with their own messages)
-            too_fast = np.flatnonzero(~((vs * vs).sum(axis=1) <= limit * limit))
-            if too_fast.size:
-                i = int(too_fast[0])
-                raise InvalidArgumentError(
-                    f"v: every particle's speed must be <= speed_limit = {limit:g} m/s, got "
-                    f"{np.linalg.norm(vs[i]):g} m/s for particle {i} (particles "
-                    f"{too_fast.tolist()} too fast)")
-        self.batch.set_state(env, x, vs)
+        self.batch.set_state(self._env_index(env_index), real_array("x", x), real_array("v", v))
 
     def render(self):
         """``rgb_array``: a tuple of ``num_envs`` frames (H, W, 3) uint8. ``human``: one window

@@ -246,6 +246,13 @@ def _announce(what: str) -> None:
                    "ahead to do it at install time.", what, where)
 
 
+def suppress_compile_notice() -> None:
+    """Never log the compile notice in this process (``python -m particle_gym.compile``)."""
+    global _announced
+    with _announce_lock:
+        _announced = True
+
+
 @contextlib.contextmanager
 def announce_slow_compile(what: str):
     """Log the one-time compile notice if the block runs longer than ANNOUNCE_AFTER seconds."""

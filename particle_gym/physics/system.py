@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 
+from particle_gym.autothreads import AutoThreads
 from particle_gym.physics import lanes
 from particle_gym.physics.integrators import INTEGRATORS
 from particle_gym.physics.jit import bind
@@ -48,7 +49,10 @@ class ParticleSystem:
         model: the static description.
         num_envs: batch size, >= 1.
         integrator: a key of :data:`~particle_gym.physics.integrators.INTEGRATORS`.
-        parallel: ``True``/``False``, or ``"auto"`` (threads when ``use_threads``).
+        parallel: ``True`` (threads), ``False`` (serial), or ``"auto"``: for a batch that
+            ``use_threads`` would thread, both paths, with :class:`~particle_gym.autothreads.
+            AutoThreads` timing them while running and keeping the faster (they give bitwise
+            the same results); else serial.
         speed_limit: m/s; a system whose state turns non-finite or any of whose particles ends a
             step faster than this is reported unhealthy by :meth:`step`.
     """
@@ -58,9 +62,14 @@ class ParticleSystem:
         self.model = model
         self.num_envs = check_int("num_envs", num_envs, 1)
         self.integrator = check_choice("integrator", integrator, INTEGRATORS)
-        if isinstance(parallel, str) and parallel == "auto":
+        # "auto" threads (and times them against serial) only a batch that use_threads picks
+        self.auto = isinstance(parallel, str) and parallel == "auto"
+        if self.auto:
             parallel = use_threads(self.num_envs, integrator)
-        self.parallel = check_choice("parallel", parallel, (True, False))
+            self.auto = parallel
+        if not isinstance(parallel, (bool, np.bool_)):
+            raise ValueError(f"parallel must be True, False or \"auto\", got {parallel!r}")
+        self.parallel = bool(parallel)
         self.speed_limit = math.inf if speed_limit == math.inf else check_positive(
             "speed_limit", speed_limit)
         n, d = model.num_particles, model.dim
@@ -82,11 +91,12 @@ class ParticleSystem:
         self._force = np.zeros(shape)
         self._accel = np.zeros(shape)
         self._advance = None  # the compiled step, bound at the first ``step``
+        self._run_advance = None
         self._bound_state = None
 
     def __getstate__(self):
         state = self.__dict__.copy()
-        state["_advance"] = None  # a compiled entry point does not pickle
+        state["_advance"] = state["_run_advance"] = None  # compiled entry points do not pickle
         state["_bound_state"] = None
         return state
 
@@ -164,28 +174,73 @@ class ParticleSystem:
         state = self.state
         stepping = lanes.Stepping(float(h), int(num_substeps))
         report = lanes.Report(self.contacts, self.healthy, float(self.speed_limit))
-        calls = [(self.model, state, stepping, part, report, INTEGRATORS[self.integrator].code,
-                  self.lane_width, self.model.dim) for part in self.parts]
+        def args(part):
+            return (self.model, state, stepping, part, report, INTEGRATORS[self.integrator].code,
+                    self.lane_width, self.model.dim)
+
         if self._advance is None or any(
                 a is not b for a, b in zip(state, self._bound_state, strict=True)):
             # looked up once for these argument types (jit.bind), and again if a state array
             # was replaced; the integrator, the lane width and d are compiled in
             self._bound_state = state
-            self._advance = bind(lanes.advance_batch, calls[0], (5, 6, 7),
+            self._advance = bind(lanes.advance_batch, args(self.work), (5, 6, 7),
                                  what=self.describe())
-        if self.threads is None:
-            self._advance(*calls[0])
-        else:
-            self.threads.run(self._advance, calls)
+            self._run_advance = self.runner(self._advance, args)
+        else:  # h and num_substeps may differ from the last call
+            self._run_advance.rebind(args)
+        self._run_advance()
+
+    def runner(self, entry, args_of, combine=None) -> Runner:
+        """A :class:`Runner` calling the compiled ``entry`` over the whole batch the way
+        ``parallel`` says: once on ``args_of(self.work)`` (serial), on ``args_of(part)`` for
+        every part at once (threads), or either, as :class:`~particle_gym.autothreads.
+        AutoThreads` finds faster (``"auto"``). ``combine`` reduces the per-part results of a
+        threaded call to the result of a serial one (None: results are dropped)."""
+        return Runner(self, entry, args_of, combine)
 
     def describe(self) -> str:
         """One line naming what this system compiles: integrator, d, lanes, threads."""
+        threads = f", {len(self.parts)} threads" if self.threads else ""
         return (f"integrator={self.integrator}, dim={self.model.dim}, "
                 f"{self.lane_width} lane{'s' if self.lane_width > 1 else ''}"
-                f"{f', {len(self.parts)} threads' if self.threads else ''}")
+                f"{threads}{' or serial (auto)' if self.auto else ''}")
 
     def energy(self) -> np.ndarray:
         """(num_envs, 3) J: kinetic, gravitational (+ attractor) potential, spring potential."""
         out = np.empty((self.num_envs, 3))
         lanes.batch_energy(self.model, self.x, self.v, out)
         return out
+
+
+class Runner:
+    """Calls one compiled batch entry point serially, threaded, or as AutoThreads picks; made by
+    :meth:`ParticleSystem.runner`. ``runner()`` steps the batch and returns the entry's result
+    (serial) or ``combine`` of the per-part results (threaded)."""
+
+    def __init__(self, system: ParticleSystem, entry, args_of, combine=None):
+        self.system, self.entry, self.combine = system, entry, combine
+        self.rebind(args_of)
+        threads = system.threads
+        if threads is None:
+            self._call = self._serial
+        elif system.auto:
+            self.chooser = AutoThreads(self._serial, self._threaded)
+            self._call = self.chooser
+        else:
+            self._call = self._threaded
+
+    def rebind(self, args_of) -> None:
+        """New argument tuples (same types): ``args_of(work)`` for the whole batch and for each
+        part."""
+        self.whole = args_of(self.system.work)
+        self.parts = [args_of(part) for part in self.system.parts]
+
+    def _serial(self):
+        return self.entry(*self.whole)
+
+    def _threaded(self):
+        results = self.system.threads.run(self.entry, self.parts)
+        return None if self.combine is None else self.combine(results)
+
+    def __call__(self):
+        return self._call()

@@ -8,7 +8,13 @@ from typing import NamedTuple
 import numpy as np
 
 from particle_gym.envs.params import InvalidArgumentError, Params, arg
-from particle_gym.envs.task import ChainTask, control_cost, observe_particles, record_common
+from particle_gym.envs.task import (
+    ChainTask,
+    control_cost,
+    observe_particles,
+    record_common,
+    snap_onto_box,
+)
 from particle_gym.physics.jit import kernel
 
 
@@ -151,7 +157,8 @@ class ChainBounce(ChainTask):
 def _observe_env(task, e, x, v, obs):
     """Row e of the observation: x, v, then the centre of mass's height y (m) and vertical
     velocity v_y (m/s), and target_height; returns (y, v_y)."""
-    j = observe_particles(e, x, v, obs, task.lower, task.upper)
+    snap_onto_box(e, x, task.lower, task.upper)
+    j = observe_particles(e, x, v, obs)
     y = 0.0
     vy = 0.0
     for i in range(x.shape[1]):

@@ -10,7 +10,13 @@ import numpy as np
 
 from particle_gym.envs.params import Params, arg
 from particle_gym.envs.scene import ChainSceneParams, Scene, chain_scene
-from particle_gym.envs.task import ChainTask, control_cost, observe_particles, record_common
+from particle_gym.envs.task import (
+    ChainTask,
+    control_cost,
+    observe_particles,
+    record_common,
+    snap_onto_box,
+)
 from particle_gym.physics.jit import kernel
 
 
@@ -163,7 +169,8 @@ class ChainHold(ChainTask):
 def _observe_env(task, e, x, v, obs):
     """Row e of the observation; returns (distance (m), wind force along x (N))."""
     d = x.shape[2]
-    j = observe_particles(e, x, v, obs, task.lower, task.upper)
+    snap_onto_box(e, x, task.lower, task.upper)
+    j = observe_particles(e, x, v, obs)
     distance2 = 0.0
     gust = math.sin(task.omega * task.t[e])
     for k in range(d):

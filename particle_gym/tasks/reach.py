@@ -9,7 +9,13 @@ from typing import NamedTuple
 import numpy as np
 
 from particle_gym.envs.params import InvalidArgumentError, Params, arg
-from particle_gym.envs.task import ChainTask, control_cost, observe_particles, record_common
+from particle_gym.envs.task import (
+    ChainTask,
+    control_cost,
+    observe_particles,
+    record_common,
+    snap_onto_box,
+)
 from particle_gym.physics.jit import kernel
 
 
@@ -186,7 +192,8 @@ def _observe_env(task, e, x, v, obs) -> float:
     """Row e of the observation: x, v, target, target - x_tail; returns the tail-to-target
     distance |target - x_tail| (m)."""
     d = x.shape[2]
-    j = observe_particles(e, x, v, obs, task.lower, task.upper)
+    snap_onto_box(e, x, task.lower, task.upper)
+    j = observe_particles(e, x, v, obs)
     distance2 = 0.0
     for k in range(d):
         offset = task.target[e, k] - x[e, x.shape[1] - 1, k]
