@@ -38,6 +38,7 @@ from particle_gym.sb3 import make_vec_env
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train import (  # noqa: E402  (train.py is a script beside this one, not a package module)
     ALGOS,
+    HelpFormatter,
     normalize_kwargs,
     record_frames,
     run_episodes,
@@ -138,7 +139,7 @@ def model_files(run: Run, which: str) -> tuple[Path, Path]:
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                     formatter_class=HelpFormatter)
     parser.add_argument("run", type=Path,
                         help="run folder written by agents/train.py or by rl_zoo3.train")
     parser.add_argument("--model", default="final",

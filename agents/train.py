@@ -120,9 +120,18 @@ def parse_key_values(pairs: list[str] | None, flag: str) -> dict:
     return out
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends an argument's default to its help unless the help already states it."""
+
+    def _get_help_string(self, action):
+        if "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                     formatter_class=HelpFormatter)
     parser.add_argument("--algo", default=None, choices=sorted(ALGOS),
                         help=f"RL algorithm (default: {DEFAULT_ALGO})")
     parser.add_argument("--env", default=None, help=f"registered env id (default: {DEFAULT_ENV})")

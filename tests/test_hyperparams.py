@@ -55,8 +55,10 @@ def test_path_rejects_an_unknown_algo():
 @pytest.mark.parametrize("env_id", [*particle_gym.ENVS, hpf.DEFAULT_ENTRY])
 def test_every_entry_is_the_measured_configuration(algo, env_id):
     table = hpf.read_table(hpf.path(algo))
-    assert env_id in table  # every registered task has its own entry
-    hp = table[env_id]
+    hp, used_default = hpf.entry(table, env_id)
+    # the chain tasks have entries of their own; ChainHold (no tuned hyperparameters) shows the
+    # fallback to the default entry
+    assert used_default == (env_id == "particle_gym/ChainHold-v0")
     want = MEASURED[algo]
     args = train.parse_args(["--algo", algo])
     n_timesteps, n_envs, policy, env_kwargs = train.script_settings(hp, args)

@@ -73,8 +73,8 @@ def test_an_edit_to_another_compiled_module_recompiles(package_copy):
     assert result(again) == result(first)
     forces = root / "particle_gym" / "physics" / "forces.py"
     source = forces.read_text()
-    edited = source.replace("weight = particles.mass[i] * gravity.acceleration[g, k]",
-                            "weight = 2.0 * particles.mass[i] * gravity.acceleration[g, k]")
+    edited = source.replace("weight = mass[i] * gravity.acceleration[g, k]",
+                            "weight = 2.0 * mass[i] * gravity.acceleration[g, k]")
     assert edited != source
     forces.write_text(edited)
     after = run_probe(root, env)
