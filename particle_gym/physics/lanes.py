@@ -268,7 +268,7 @@ def advance_batch(model, state, stepping, work, report, method, width, dim):
                                                        report.speed_limit)
 
 
-@kernel(entry=True)
+@kernel(entry=True, error_model="numpy")  # as the lane kernels it inlines: x / 0 is inf, no raise
 def batch_accelerations(model, state, f, a, dim):
     """Derivative evaluation over a batch: a[e] = f[e]/m (m/s^2) and the forces f[e] (N) for
     every system e at ``state`` (each (num_envs, n, d)); ``dim`` = d, compiled in."""
