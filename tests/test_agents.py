@@ -154,7 +154,8 @@ def test_every_registered_task_has_hyperparameters():
     for algo in train.ALGOS:
         for env_id in particle_gym.ENVS:
             hp, used_default = train.load_hyperparams(algo, env_id, {})
-            assert not used_default, (algo, env_id)
+            # ChainHold has no tuned entry: it trains on the default one
+            assert used_default == (env_id == "particle_gym/ChainHold-v0"), (algo, env_id)
             assert hp["n_timesteps"] > 0 and hp["n_envs"] >= 1, (algo, env_id)
             # every key but the script's own is a constructor argument of the algorithm
             env = make_vec_env(env_id, n_envs=hp["n_envs"], seed=0)
