@@ -18,7 +18,8 @@ Three things are printed:
    Python cost of one call is spread over them; the column "compiled, 1/call" shows the rate when
    every substep is its own ``ParticleSystem.step`` call.
 3. Where threads over the batch start to pay: ``ParticleSystem(parallel=False)`` vs
-   ``parallel=True`` at several ``num_envs``, for the env's two benchmark settings (default:
+   ``parallel=True`` (a Python thread per core, each stepping a part of the batch) at several
+   ``num_envs``, for the env's two benchmark settings (default:
    ChainReach-v0's registered particles, integrator and substeps per call; heavy: 10 particles,
    rk4, 10 substeps per call), the chain of ``chain_model`` with that many particles.
 
@@ -353,11 +354,8 @@ def substep_table(model, args, batch: int):
 
 
 def crossover_table(args, settings):
-    """Serial vs parallel=True at each size; parallel also with numba limited to 1 thread, which
-    separates what the prange version's code costs from what the second thread brings."""
-    import numba
-
-    threads = numba.get_num_threads()
+    """Serial vs parallel=True (a Python thread per core over parts of the batch, the same
+    compiled step) at each size."""
     rows = []
     suggestions = {}
     for label, n_particles, name, per_call in settings:
@@ -365,17 +363,11 @@ def crossover_table(args, settings):
         speedups = []
         for num_envs in args.sizes:
             serial, _ = rate_compiled(model, name, num_envs, False, per_call, args)
-            numba.set_num_threads(1)
-            try:
-                par1, _ = rate_compiled(model, name, num_envs, True, per_call, args)
-            finally:
-                numba.set_num_threads(threads)
             par, _ = rate_compiled(model, name, num_envs, True, per_call, args)
             speedups.append(par / serial)
             # system-steps/s: num_envs systems each advanced by one call of per_call substeps
             rows.append([label, str(num_envs), fmt_rate(serial * num_envs / per_call),
-                         fmt_rate(par1 * num_envs / per_call), fmt_rate(par * num_envs / per_call),
-                         f"{par1 / serial:.2f}", f"{par / par1:.2f}", f"{par / serial:.2f}",
+                         fmt_rate(par * num_envs / per_call), f"{par / serial:.2f}",
                          f"{1e6 * per_call / serial:.1f}", f"{1e6 * per_call / par:.1f}"])
         # smallest size from which parallel wins at every larger measured size
         crossover = None
@@ -413,11 +405,11 @@ def main(argv=None) -> int:
         args.target_s, args.repeats = 0.05, 3
         args.sizes = [1, 16, 64, 1024]
 
-    import numba
+    from particle_gym.physics.threads import available_cores
 
     print("# bench_core: compiled particle core vs plain numpy")
     print(machine_header(("numpy", "numba")))
-    print(f"numba threads: {numba.get_num_threads()}")
+    print(f"threads for parallel=True: {available_cores()} (one per core)")
     cli = " ".join(sys.argv[1:] if argv is None else argv)
     print(f"command: python benchmarks/bench_core.py {cli}")
     print()
@@ -448,7 +440,6 @@ def main(argv=None) -> int:
 
 
 def speed_section(model, args) -> None:
-    import numba
 
     print(f"## 2. Substeps per second, 10-particle chain, {args.substeps_per_call} substeps per "
           f"call (best of {args.repeats}; median in brackets)")
@@ -464,7 +455,6 @@ def speed_section(model, args) -> None:
     rk4 = ratios.get("rk4", (float("nan"),))[0]
     print(f"Target: compiled single-system rk4 >= 50x numpy: measured {rk4:.0f}x -> "
           f"{'MET' if rk4 >= 50 else 'NOT MET'}")
-    print(f"threading layer: {numba.threading_layer()}")
     print()
 
 
@@ -480,12 +470,8 @@ def crossover_section(args) -> None:
                  "substeps/call", dflt.n_particles, dflt.integrator, dflt.substeps),
                 ("heavy: 10 particles, rk4, 10 substeps/call", 10, "rk4", 10)]
     rows, suggestions = crossover_table(args, settings)
-    print_table(["setting", "num_envs", "serial sys-steps/s", "parallel, 1 thread",
-                 "parallel", "par1/ser", "par/par1", "par/ser", "serial us/call",
-                 "parallel us/call"], rows)
-    print()
-    print("par1/ser: the prange kernel on 1 thread vs the serial kernel (code, not threads); "
-          "par/par1: what the threads add; par/ser: the two together")
+    print_table(["setting", "num_envs", "serial sys-steps/s", "parallel sys-steps/s",
+                 "par/ser", "serial us/call", "parallel us/call"], rows)
     print()
     for label, n in suggestions.items():
         print(f"parallel pays from num_envs = {n} on ({label})" if n else
