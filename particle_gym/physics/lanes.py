@@ -164,6 +164,35 @@ def block_scratch(scratch, b):
 
 
 @kernel(**LANE_FLAGS)
+def run_substeps(model, lanes, stepping, scratch, method, width, dim):
+    """``stepping.num_substeps`` substeps of ``stepping.h`` with integrator ``method`` on the
+    block ``lanes`` (each array (n, d, W), lane-last), colliding with the walls after each;
+    advances ``lanes.t`` and counts wall contacts into ``lanes.contacts`` (W,).
+
+    A compiled function of its own, called once per block: the integrator, the derivative
+    evaluation and the forces are inlined into this small body. Inlined into the larger
+    ``advance_block`` they took numba several times as long to compile.
+    """
+    method = literally(method)
+    width = literally(width)
+    dim = literally(dim)
+    h = stepping.h
+    t, contacts = lanes.t, lanes.contacts
+    size = lanes.v.size
+    vf, v_start = lanes.v.reshape(size), scratch.v_start.reshape(size)
+    dyn = dynamics(model)
+    begin(method, dyn, lanes, scratch, width, dim)
+    for _ in range(stepping.num_substeps):
+        for j in range(size):
+            v_start[j] = vf[j]
+        substep(method, dyn, lanes, h, scratch, width, dim)
+        for lane in range(width):
+            t[lane] += h
+        collide(model.walls, lanes.x, lanes.v, scratch.v_start, h, contacts, scratch.tmp,
+                width, dim)
+
+
+@kernel(**LANE_FLAGS)
 def advance_block(model, state, stepping, work, block, method, width, dim):
     """Advance the systems of block ``block`` of ``work`` (block B = work.first_block + block of
     the batch: systems B * W .. B * W + W - 1) by ``stepping.num_substeps`` substeps of
@@ -201,20 +230,7 @@ def advance_block(model, state, stepping, work, block, method, width, dim):
                     bx[i, k, lane] = x[e, i, k]
                     bv[i, k, lane] = v[e, i, k]
                     bc[i, k, lane] = ctrl[e, i, k]
-    lanes = Lanes(bx, bv, bc, t, contacts)
-    h = stepping.h
-    size = lanes.v.size
-    vf, v_start = lanes.v.reshape(size), scratch.v_start.reshape(size)
-    dyn = dynamics(model)
-    begin(method, dyn, lanes, scratch, width, dim)
-    for _ in range(stepping.num_substeps):
-        for j in range(size):
-            v_start[j] = vf[j]
-        substep(method, dyn, lanes, h, scratch, width, dim)
-        for lane in range(width):
-            t[lane] += h
-        collide(model.walls, lanes.x, lanes.v, scratch.v_start, h, contacts, scratch.tmp,
-                width, dim)
+    run_substeps(model, Lanes(bx, bv, bc, t, contacts), stepping, scratch, method, width, dim)
     if width > 1:
         for lane in range(count):
             for i in range(n):
@@ -268,7 +284,15 @@ def advance_batch(model, state, stepping, work, report, method, width, dim):
                                                        report.speed_limit)
 
 
-@kernel(entry=True, error_model="numpy")  # as the lane kernels it inlines: x / 0 is inf, no raise
+@kernel(**LANE_FLAGS)
+def system_accelerations(dyn, x, v, t, ctrl, f, a, tmp, dim):
+    """``accelerations`` of one system (a block of one lane, (n, d, 1) arrays), compiled as a
+    function of its own: inlined into the loop of ``batch_accelerations`` it took numba minutes
+    to compile."""
+    accelerations(dyn, x, v, t, ctrl, f, a, tmp, 1, dim)
+
+
+@kernel(entry=True)
 def batch_accelerations(model, state, f, a, dim):
     """Derivative evaluation over a batch: a[e] = f[e]/m (m/s^2) and the forces f[e] (N) for
     every system e at ``state`` (each (num_envs, n, d)); ``dim`` = d, compiled in."""
@@ -279,9 +303,10 @@ def batch_accelerations(model, state, f, a, dim):
     dyn = dynamics(model)
     for e in range(state.x.shape[0]):
         t[0] = state.t[e]
-        accelerations(dyn, state.x[e].reshape((n, dim, 1)), state.v[e].reshape((n, dim, 1)), t,
-                      state.control[e].reshape((n, dim, 1)), f[e].reshape((n, dim, 1)),
-                      a[e].reshape((n, dim, 1)), tmp, 1, dim)
+        system_accelerations(dyn, state.x[e].reshape((n, dim, 1)),
+                             state.v[e].reshape((n, dim, 1)), t,
+                             state.control[e].reshape((n, dim, 1)), f[e].reshape((n, dim, 1)),
+                             a[e].reshape((n, dim, 1)), tmp, dim)
 
 
 @kernel(entry=True)

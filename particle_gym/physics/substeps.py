@@ -36,8 +36,8 @@ Stability on the scalar test equation (the amplification matrices are in ``ampli
 * semi_implicit_euler: mu^2 + (q + z^2 - 2) mu + 1 - q = 0 (z = h sqrt(k), q = h c); Jury's test
   gives z^2 + 2 q <= 4, worst at the box corner (omega_max, damping_max):
   h_max = 4 / (damping_max + sqrt(damping_max^2 + 4 omega_max^2)), 2/omega on an undamped spring.
-* verlet (v + h a seen by damping, see ``integrators.verlet``): h omega <= 2 undamped, h c <= 1 on pure
-  damping; in between the box is checked numerically.
+* verlet (v + h a seen by damping, see ``integrators.verlet``): h omega <= 2 undamped, h c <= 1
+  on pure damping; in between the box is checked numerically.
 * rk4: h omega <= 2 sqrt 2 undamped, h c <= 2.785 on the real axis.
 * euler: |1 + h lambda| <= 1 needs h k <= c for every mode: h_max = min(damping_min /
   omega_max^2, 2 / damping_max). Without drag there is no stable step for undamped springs.

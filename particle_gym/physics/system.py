@@ -90,6 +90,9 @@ class ParticleSystem:
         self.healthy = np.ones(self.num_envs, dtype=np.bool_)
         self._force = np.zeros(shape)
         self._accel = np.zeros(shape)
+        # where deriv_eval and forces evaluate: x, v (num_envs, n, d), t (num_envs,)
+        self._eval_x, self._eval_v, self._eval_t = (np.zeros(shape), np.zeros(shape),
+                                                    np.zeros(self.num_envs))
         self._advance = None  # the compiled step, bound at the first ``step``
         self._run_advance = None
         self._bound_state = None
@@ -141,11 +144,10 @@ class ParticleSystem:
             out_shape = y.shape
             y2 = y.reshape(self.num_envs, self.dim)
             half = self.dim // 2
-            x = np.ascontiguousarray(y2[:, :half]).reshape(self.x.shape)
-            v = np.ascontiguousarray(y2[:, half:]).reshape(self.v.shape)
-        times = self.t if t is None else np.broadcast_to(
-            np.asarray(t, dtype=np.float64), (self.num_envs,)).copy()
-        self.forces(x, v, times)
+            x = y2[:, :half].reshape(self.x.shape)
+            v = y2[:, half:].reshape(self.v.shape)
+        self.forces(x, v, t)
+        v = self._eval_v
         b = self.num_envs
         return np.concatenate([v.reshape(b, -1), self._accel.reshape(b, -1)], axis=1).reshape(
             out_shape)
@@ -154,11 +156,14 @@ class ParticleSystem:
         """The forces f (num_envs, n, d) N at positions ``x``, velocities ``v`` (each
         (num_envs, n, d)) and times ``t`` (num_envs,), by default the current state, with the
         current ``control``. Returns an internal buffer (valid until the next call)."""
-        x = self.x if x is None else np.ascontiguousarray(x, dtype=np.float64)
-        v = self.v if v is None else np.ascontiguousarray(v, dtype=np.float64)
-        t = self.t if t is None else np.ascontiguousarray(t, dtype=np.float64)
-        lanes.batch_accelerations(self.model, lanes.State(x, v, t, self.control), self._force,
-                                  self._accel, self.model.dim)
+        # copied into buffers of the state's own types, so that one compiled specialisation
+        # serves every call (a read-only or strided argument would compile another)
+        x_eval, v_eval, t_eval = self._eval_x, self._eval_v, self._eval_t
+        x_eval[...] = self.x if x is None else x
+        v_eval[...] = self.v if v is None else v
+        t_eval[...] = self.t if t is None else t
+        lanes.batch_accelerations(self.model, lanes.State(x_eval, v_eval, t_eval, self.control),
+                                  self._force, self._accel, self.model.dim)
         return self._force
 
     # --- the package's own integrators -----------------------------------------------------------
