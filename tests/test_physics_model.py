@@ -210,7 +210,7 @@ def test_bad_force_fields(call, pattern):
     (dict(num_envs=0), r"num_envs must be an integer in \[1, inf\), got 0"),
     (dict(num_envs=2.0), r"num_envs must be an integer in \[1, inf\), got 2\.0"),
     (dict(integrator="leapfrog"), r"integrator must be one of \[.*'rk4'.*\], got 'leapfrog'"),
-    (dict(parallel="yes"), r"parallel must be one of .*got 'yes'"),
+    (dict(parallel="yes"), r"parallel must be True, False or \"auto\", got 'yes'"),
     (dict(speed_limit=-1.0), r"speed_limit must be in \(0, inf\), got -1\.0"),
     (dict(speed_limit=NAN), r"speed_limit must be a finite real number in \(0, inf\), got nan"),
 ])

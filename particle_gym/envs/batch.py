@@ -169,7 +169,7 @@ class Batch:
     def __getstate__(self):
         # compiled entry points do not pickle: drop them, the next step binds them again
         state = self.__dict__.copy()
-        state["_step_call"] = state["_score_call"] = state["_run_step"] = None
+        state["_step_call"] = state["_score_call"] = state["step_runner"] = None
         return state
 
     # --- reset -------------------------------------------------------------------------------
