@@ -114,6 +114,11 @@ class AutoThreads:
         else:
             self._start_round(first=True)
 
+    def replace_paths(self, serial: Callable, threaded: Callable) -> None:
+        """Call these from now on (the same two paths with new arguments bound), keeping the
+        timings."""
+        self._fns = {SERIAL: serial, THREADED: threaded}
+
     # --- calling -------------------------------------------------------------------------
 
     def __call__(self, *args, **kwargs):

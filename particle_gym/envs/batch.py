@@ -217,7 +217,7 @@ class Batch:
             self.buffers.action[...] = a
         if self._step_call is None:
             self._bind()
-        if not self.step_runner():
+        if not self.step_runner.call():
             raise ValueError(f"action must be finite, got {action!r}")
         self._score_call(*self._score_args)
 

@@ -17,6 +17,7 @@ compiled integrators with collisions after every substep.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -96,6 +97,7 @@ class ParticleSystem:
         self._advance = None  # the compiled step, bound at the first ``step``
         self._run_advance = None
         self._bound_state = None
+        self._step_key = None
 
     def __getstate__(self):
         state = self.__dict__.copy()
@@ -176,24 +178,36 @@ class ParticleSystem:
         its state is finite with all speeds <= ``speed_limit``. ``h`` and ``num_substeps`` are
         trusted here (the hot path); callers validate them once.
         """
+        run = self._run_advance
+        bound = self._bound_state
+        if (run is None or (h, num_substeps) != self._step_key or self.x is not bound.x
+                or self.v is not bound.v or self.t is not bound.t
+                or self.control is not bound.control):
+            run = self._bind_step(h, num_substeps)
+        run.call()
+
+    def _bind_step(self, h: float, num_substeps: int) -> Runner:
+        """The runner of ``step`` for these h and num_substeps and the current state arrays;
+        the compiled function is looked up once for the argument types (``jit.bind``), and again
+        if a state array was replaced (the integrator, the lane width and d are compiled in)."""
         state = self.state
         stepping = lanes.Stepping(float(h), int(num_substeps))
         report = lanes.Report(self.contacts, self.healthy, float(self.speed_limit))
+
         def args(part):
             return (self.model, state, stepping, part, report, INTEGRATORS[self.integrator].code,
                     self.lane_width, self.model.dim)
 
-        if self._advance is None or any(
+        if self._advance is None or self._bound_state is None or any(
                 a is not b for a, b in zip(state, self._bound_state, strict=True)):
-            # looked up once for these argument types (jit.bind), and again if a state array
-            # was replaced; the integrator, the lane width and d are compiled in
-            self._bound_state = state
             self._advance = bind(lanes.advance_batch, args(self.work), (5, 6, 7),
                                  what=self.describe())
             self._run_advance = self.runner(self._advance, args)
-        else:  # h and num_substeps may differ from the last call
+        else:  # the same arrays with another h or num_substeps: keep the runner (its timings)
             self._run_advance.rebind(args)
-        self._run_advance()
+        self._bound_state = state
+        self._step_key = (h, num_substeps)
+        return self._run_advance
 
     def runner(self, entry, args_of, combine=None) -> Runner:
         """A :class:`Runner` calling the compiled ``entry`` over the whole batch the way
@@ -219,33 +233,39 @@ class ParticleSystem:
 
 class Runner:
     """Calls one compiled batch entry point serially, threaded, or as AutoThreads picks; made by
-    :meth:`ParticleSystem.runner`. ``runner()`` steps the batch and returns the entry's result
-    (serial) or ``combine`` of the per-part results (threaded)."""
+    :meth:`ParticleSystem.runner`. ``runner.call()`` (or ``runner()``) steps the batch and
+    returns the entry's result (serial) or ``combine`` of the per-part results (threaded).
+    ``call`` is the fastest path to that: for a serial runner, the entry point with its
+    arguments bound (``functools.partial``)."""
 
     def __init__(self, system: ParticleSystem, entry, args_of, combine=None):
         self.system, self.entry, self.combine = system, entry, combine
+        self.chooser = None
         self.rebind(args_of)
-        threads = system.threads
-        if threads is None:
-            self._call = self._serial
-        elif system.auto:
+        if system.threads is not None and system.auto:
             self.chooser = AutoThreads(self._serial, self._threaded)
-            self._call = self.chooser
+        self._choose()
+
+    def _choose(self) -> None:
+        if self.system.threads is None:
+            self.call = self._serial
+        elif self.chooser is not None:
+            self.call = self.chooser
         else:
-            self._call = self._threaded
+            self.call = self._threaded
 
     def rebind(self, args_of) -> None:
         """New argument tuples (same types): ``args_of(work)`` for the whole batch and for each
         part."""
-        self.whole = args_of(self.system.work)
+        self._serial = functools.partial(self.entry, *args_of(self.system.work))
         self.parts = [args_of(part) for part in self.system.parts]
-
-    def _serial(self):
-        return self.entry(*self.whole)
+        if self.chooser is not None:  # the chooser keeps its timings, with the new serial call
+            self.chooser.replace_paths(self._serial, self._threaded)
+        self._choose()
 
     def _threaded(self):
         results = self.system.threads.run(self.entry, self.parts)
         return None if self.combine is None else self.combine(results)
 
     def __call__(self):
-        return self._call()
+        return self.call()
