@@ -29,6 +29,7 @@ from collections.abc import Sequence
 import gymnasium as gym
 
 import particle_gym
+from particle_gym.envs.params import EnvParams
 from particle_gym.physics import jit
 from particle_gym.physics.integrators import INTEGRATORS
 from particle_gym.physics.lanes import lane_width
@@ -41,7 +42,7 @@ def combinations(env_ids: Sequence[str], integrators: Sequence[str | None],
     out, seen = [], set()
     for env_id in env_ids:
         for integrator in integrators:
-            width_of = integrator or "rk4"
+            width_of = integrator or EnvParams().integrator  # the envs' default
             for dim in dims:
                 for n in num_envs:
                     key = (env_id, integrator, dim, lane_width(n, width_of))

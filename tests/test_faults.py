@@ -362,18 +362,9 @@ def test_numpy_integer_seed_is_accepted():
     np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("action", [np.zeros(8, dtype=complex), [1j] * 8, [0.5 + 0j] * 8])
-def test_complex_actions_are_refused(action):
-    """Fault: complex actions were accepted with a ComplexWarning (imaginary part dropped)."""
-    env = gym.make(REACH)
-    env.reset(seed=1)
-    before = state(env)
-    with pytest.raises((TypeError, ValueError), match="action"):
-        env.step(action)
-    assert_same_state(before, state(env))
-
-
-@pytest.mark.parametrize("action", [None, "0", [None] * 8, np.zeros(7), np.full(8, np.nan),
+# complex actions were a fault: accepted with a ComplexWarning (imaginary part dropped)
+@pytest.mark.parametrize("action", [np.zeros(8, dtype=complex), [1j] * 8, [0.5 + 0j] * 8,
+                                    None, "0", [None] * 8, np.zeros(7), np.full(8, np.nan),
                                     np.zeros((1, 8)), {"a": 1}])
 def test_bad_actions_are_refused_naming_action(action):
     env = gym.make(REACH)

@@ -77,8 +77,6 @@ def collide(walls, x, v, v_start, h, contacts, tmp, width, dim):
     """
     width = literally(width)
     dim = literally(dim)
-    width = literally(width)
-    dim = literally(dim)
     normal = walls.normal
     n = x.shape[0]
     depth = tmp[0]

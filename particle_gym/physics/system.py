@@ -63,14 +63,14 @@ class ParticleSystem:
         self.model = model
         self.num_envs = check_int("num_envs", num_envs, 1)
         self.integrator = check_choice("integrator", integrator, INTEGRATORS)
-        # "auto" threads (and times them against serial) only a batch that use_threads picks
-        self.auto = isinstance(parallel, str) and parallel == "auto"
-        if self.auto:
+        auto = isinstance(parallel, str) and parallel == "auto"
+        if auto:
             parallel = use_threads(self.num_envs, integrator)
-            self.auto = parallel
         if not isinstance(parallel, (bool, np.bool_)):
             raise ValueError(f"parallel must be True, False or \"auto\", got {parallel!r}")
         self.parallel = bool(parallel)
+        # "auto" times threads against serial, for a batch that use_threads would thread
+        self.auto = auto and self.parallel
         self.speed_limit = math.inf if speed_limit == math.inf else check_positive(
             "speed_limit", speed_limit)
         n, d = model.num_particles, model.dim
