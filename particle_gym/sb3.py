@@ -25,9 +25,9 @@ What it reproduces of ``DummyVecEnv([lambda: gym.make(env_id), ...])`` (pinned b
   ``truncated and not terminated`` (what SB3's buffers use to bootstrap past a time limit);
   the reset's info goes to ``self.reset_infos[i]``, as in ``DummyVecEnv``.
 * ``infos`` is a list of ``num_envs`` dicts with the single env's keys (``distance``,
-  ``is_success``, ``energy``, ``n_contacts``, ``diverged``, ...) in the single env's order. The
-  values are Python scalars (``float``, ``bool``, ``int``) rather than the single env's numpy
-  scalars: equal, and cheaper to build for a large batch.
+  ``is_success``, ``energy``, ``n_contacts``, ``n_impacts``, ``n_resting``, ``diverged``, ...)
+  in the single env's order. The values are Python scalars (``float``, ``bool``, ``int``)
+  rather than the single env's numpy scalars: equal, and cheaper to build for a large batch.
 * rewards are float32 (SB3's ``DummyVecEnv`` buffer type), dones bool.
 * ``seed(s)`` stores seeds ``s, s+1, ..., s+N-1`` that the next ``reset()`` passes to env
   0..N-1, then forgets (``DummyVecEnv`` semantics); a ``reset()`` without stored seeds continues

@@ -405,3 +405,21 @@ def test_sb3_step_none_is_a_clear_error():
     # still usable
     venv.step(np.zeros((2, venv.action_space.shape[0]), dtype=np.float32))
     venv.close()
+
+
+@pytest.mark.parametrize("env_id", [REACH, BOUNCE])  # ChainHold's wind never lets it lie still
+def test_a_chain_lying_still_makes_resting_contacts_not_impacts(env_id):
+    """Fault: a chain lying still reported every particle in every substep as a wall contact,
+    with no way to tell those from impacts. The chain drops from its start height (impacts),
+    then lies on the floor: resting contacts only, one per particle per substep."""
+    env = gym.make(env_id, reset_noise_scale=0.0)
+    env.reset(seed=0)
+    physics = env.unwrapped.batch
+    per_step = physics.system.model.num_particles * physics.substeps
+    impacts = 0
+    for _ in range(300):
+        *_, info = env.step(np.zeros(env.action_space.shape))
+        assert info["n_contacts"] == info["n_impacts"] + info["n_resting"]
+        impacts += info["n_impacts"]
+    assert impacts > 0  # the drop onto the floor
+    assert (info["n_contacts"], info["n_impacts"], info["n_resting"]) == (per_step, 0, per_step)

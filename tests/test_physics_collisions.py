@@ -170,9 +170,11 @@ def test_contact_counts_of_a_particle_between_two_walls():
     system.v[:, 0, 0] = [3.0, -3.0, 4.0, 0.0]
     system.step(1e-3, 2000)
     np.testing.assert_array_equal(system.contacts, [3, 3, 4, 0])
+    np.testing.assert_array_equal(system.impacts, system.contacts)  # no forces: all impacts
     # counts are per call: t in (2, 2.4] holds one impact each for the moving particles
     system.step(1e-3, 400)
     np.testing.assert_array_equal(system.contacts, [1, 1, 1, 0])
+    np.testing.assert_array_equal(system.impacts, system.contacts)
     np.testing.assert_allclose(np.abs(system.v[:, 0, 0]), [3.0, 3.0, 4.0, 0.0], rtol=1e-12)
 
 
@@ -208,3 +210,28 @@ def test_bounce_heights_are_kr_squared_powers(method):
     print(method, errors)
     assert errors[1e-4].max() < 3e-3  # measured 0.8e-3 (semi-implicit), 1.8e-3 (rk4)
     assert errors[1e-4].max() < errors[1e-3].max() / 3.0
+
+
+@pytest.mark.parametrize("method", INTEGRATOR_NAMES)
+def test_a_dropped_ball_makes_impacts_then_resting_contacts(method):
+    """Dropped from 0.2 m onto a floor with k_r = 0.5: its apexes fall as k_r^(2n) 0.2 m, and
+    each landing is one impact until the ball falls from less than the resting rule's
+    4.5 g h^2 (0.044 mm at h = 1 ms); from then on it lies on the floor, making resting contacts
+    only."""
+    b = ModelBuilder(dim=2)
+    b.add_particle([0.0, 0.2], mass=1.0)
+    b.add_gravity([0.0, -9.81])
+    b.add_wall([0.0, 0.0], [0.0, 1.0], restitution=0.5)
+    system = ParticleSystem(b.finalize(), num_envs=1, integrator=method)
+    h = 1e-3
+    system.step(h, 3000)
+    # falls from 0.2 * 0.25^n m, n = 0 .. 6, are above 0.044 mm: 7 impacts in exact arithmetic;
+    # the O(h) impact speeds of the end-of-substep rule can move the last one or two
+    assert 5 <= system.impacts[0] <= 10
+    assert system.contacts[0] > system.impacts[0]
+    system.step(h, 500)  # lying on the floor
+    # one resting contact per substep; explicit Euler's position lags a substep, so its particle
+    # reaches the plane (and is stopped there) every other substep
+    assert system.impacts[0] == 0
+    assert system.contacts[0] == (250 if method == "euler" else 500)
+    assert system.x[0, 0, 1] == pytest.approx(0.0, abs=1e-12)

@@ -400,7 +400,7 @@ def implicit_matrix(x, v, h, model):
     n, d = x.shape
     work, _ = new_work(1, n, d, "implicit_euler", model.spring_ij)
     one = Lanes(x.reshape(n, d, 1).copy(), v.reshape(n, d, 1).copy(), np.zeros((n, d, 1)),
-                np.zeros(1), np.zeros(1, dtype=np.int64))
+                np.zeros(1), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64))
     scratch = work.block_scratch(0)
     args = (Dynamics.of(model), one, float(h), scratch, d)
     bind(assemble, args, literal_args=(4,))(*args)  # d is compile-time

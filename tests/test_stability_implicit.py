@@ -95,7 +95,7 @@ def implicit_step(model, x, v, h, band, t=0.4):
     scratch = work.block_scratch(0)._replace(implicit=implicit._replace(
         **{f: getattr(implicit, f)[0] for f in implicit._fields if f != "bandwidth"}))
     one = Lanes(x.reshape(n, d, 1).copy(), v.reshape(n, d, 1).copy(), np.zeros((n, d, 1)),
-                np.array([t]), np.zeros(1, dtype=np.int64))
+                np.array([t]), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64))
     args = (Dynamics.of(model), one, float(h), scratch, 1, d)
     bind(implicit_euler, args, literal_args=(4, 5))(*args)  # width and d are compile-time
     return one.x.reshape(n, d), one.v.reshape(n, d)

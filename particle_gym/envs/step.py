@@ -65,6 +65,8 @@ class StepBuffers(NamedTuple):
         clipped: (num_envs, n_actuated * d) the actions clipped to [-1, 1] (output).
         x_before, v_before: (num_envs, n, d) the state at the step's start (for the rollback).
         contacts: (num_envs,) int64 wall contacts of the step (output).
+        impacts: (num_envs,) int64 those of the contacts that were impacts; the others were
+            resting contacts (``physics.collisions.collide``) (output).
         diverged: (num_envs,) bool (output).
         energy: (num_envs, 3) J kinetic, field potential, spring potential (output).
         energy_budget: (num_envs,) J, carried from step to step.
@@ -75,6 +77,7 @@ class StepBuffers(NamedTuple):
     x_before: np.ndarray
     v_before: np.ndarray
     contacts: np.ndarray
+    impacts: np.ndarray
     diverged: np.ndarray
     energy: np.ndarray
     energy_budget: np.ndarray
@@ -84,8 +87,8 @@ def new_buffers(num_envs: int, num_particles: int, dim: int, action_dim: int) ->
     shape = (num_envs, num_particles, dim)
     return StepBuffers(np.zeros((num_envs, action_dim)), np.zeros((num_envs, action_dim)),
                        np.zeros(shape), np.zeros(shape), np.zeros(num_envs, dtype=np.int64),
-                       np.zeros(num_envs, dtype=np.bool_), np.zeros((num_envs, 3)),
-                       np.zeros(num_envs))
+                       np.zeros(num_envs, dtype=np.int64), np.zeros(num_envs, dtype=np.bool_),
+                       np.zeros((num_envs, 3)), np.zeros(num_envs))
 
 
 @kernel(**LANE_FLAGS)
@@ -173,6 +176,7 @@ def env_step(model, state, config, buffers, work, method, width, dim):
         for e in range(first, last):
             t_end = work.lanes.t[block, e - first]
             buffers.contacts[e] = work.lanes.contacts[block, e - first]
+            buffers.impacts[e] = work.lanes.impacts[block, e - first]
             healthy = guard(model, state, config, buffers, e, t_end)
             if healthy:
                 state.t[e] = t_end
@@ -186,7 +190,8 @@ def env_step(model, state, config, buffers, work, method, width, dim):
                     for k in range(d):
                         x[e, i, k] = buffers.x_before[e, i, k]
                         v[e, i, k] = buffers.v_before[e, i, k]
-                buffers.contacts[e] = 0  # the rolled-back step had no impacts
+                buffers.contacts[e] = 0  # the rolled-back step had no contacts
+                buffers.impacts[e] = 0
                 energy(model, x[e], v[e], buffers.energy[e])
             buffers.diverged[e] = not healthy
     return True

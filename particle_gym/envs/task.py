@@ -40,7 +40,7 @@ from particle_gym.physics.jit import LANE_FLAGS, kernel
 # ``terminated`` and ``is_success`` (info dicts list them first).
 LEADING_OUTPUTS = (("reward", np.float64), ("terminated", np.bool_))
 COMMON_INFO = (("is_success", np.bool_), ("energy", np.float64), ("n_contacts", np.int64),
-               ("diverged", np.bool_))
+               ("n_impacts", np.int64), ("n_resting", np.int64), ("diverged", np.bool_))
 
 
 @dataclass(frozen=True)
@@ -94,7 +94,8 @@ class Task:
     @classmethod
     def output_dtype(cls) -> np.dtype:
         """The structured dtype of one env's step results: reward, terminated, the task's
-        ``info`` entries, then is_success, energy (J), n_contacts, diverged."""
+        ``info`` entries, then is_success, energy (J), n_contacts, n_impacts, n_resting,
+        diverged."""
         return np.dtype([*LEADING_OUTPUTS, *cls.info, *COMMON_INFO])
 
     @classmethod
@@ -223,11 +224,14 @@ def control_cost(e, action, weight) -> float:
 
 @kernel(**LANE_FLAGS)
 def record_common(e, step, out, success) -> None:
-    """The entries every task reports: is_success, energy (J), n_contacts, diverged."""
+    """The entries every task reports: is_success, energy (J), n_contacts = n_impacts +
+    n_resting (the wall contacts of the step: impacts and resting contacts), diverged."""
     row = out[e]
     row.is_success = success
     row.energy = step.energy[e, 0] + step.energy[e, 1] + step.energy[e, 2]
     row.n_contacts = step.contacts[e]
+    row.n_impacts = step.impacts[e]
+    row.n_resting = step.contacts[e] - step.impacts[e]
     row.diverged = step.diverged[e]
 
 

@@ -1,6 +1,7 @@
 """Point-plane walls (handout, "Bouncing off the walls"), for a block of W systems lane-last.
 
-Shapes as in ``forces.py``: ``x, v, v_start`` (n, d, W), ``contacts`` (W,), ``tmp`` (>= 3, W);
+Shapes as in ``forces.py``: ``x, v, v_start`` (n, d, W), ``contacts``, ``impacts`` (W,), ``tmp``
+(>= 3, W);
 ``width`` and ``dim`` are compile-time constants. A model without walls runs its loops zero
 times.
 """
@@ -49,10 +50,11 @@ def wall_depths(x, i, walls, w, depth, width, dim):
 
 
 @kernel(**LANE_FLAGS)
-def collide(walls, x, v, v_start, h, contacts, tmp, width, dim):
+def collide(walls, x, v, v_start, h, contacts, impacts, tmp, width, dim):
     """Collisions at the end of a substep of ``h`` seconds: the handout's detection and response
     with the impact speed taken at the wall, a resting-contact rule, and repeated position passes
-    until no particle is behind a wall. ``contacts`` (W,) is incremented by each lane's contacts.
+    until no particle is behind a wall. ``contacts`` (W,) is incremented by each lane's contacts,
+    ``impacts`` (W,) by those of them that were impacts (the rest were resting contacts).
 
     Detection: (X - P) . N < eps and N . V < 0. Penetration fix: a particle behind the plane,
     (X - P) . N < 0, is moved back onto it along N. Response: V' = V_T - k_r V_N, with V_N the
@@ -72,8 +74,11 @@ def collide(walls, x, v, v_start, h, contacts, tmp, width, dim):
       H is a real impact while sqrt(2 g H) > 3 g h, i.e. H > 4.5 g h^2 (4 mm at h = 10 ms,
       4e-5 m at 1 ms); lower bounces end in rest.
 
-    Contacts are counted resting ones included; at most one per particle and wall in the first
-    pass, the repeated position passes add none.
+    A contact is a particle found moving into a wall (within ``contact_epsilon`` of it, N.V < 0):
+    at most one per particle and wall in the first pass, the repeated position passes add none.
+    It is an impact if it was reflected with the wall speed above (even at k_r = 0), and a resting
+    contact if the resting rule stopped it; a chain lying on the floor makes resting contacts
+    only, one per particle on the floor per substep.
     """
     width = literally(width)
     dim = literally(dim)
@@ -102,6 +107,7 @@ def collide(walls, x, v, v_start, h, contacts, tmp, width, dim):
                         else:
                             # V' = V_T - k_r V_N
                             vn_new = walls.restitution[w] * math.sqrt(wall_speed2)
+                            impacts[lane] += 1
                         for k in range(dim):
                             v[i, k, lane] += (vn_new - vn) * normal[w, k]
                         contacts[lane] += 1

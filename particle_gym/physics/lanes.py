@@ -63,13 +63,15 @@ class Stepping(NamedTuple):
 
 class Lanes(NamedTuple):
     """One block of W systems, lane-last: x, v, ctrl (n, d, W); t (W,) s, advanced by the
-    step; contacts (W,), the wall contacts of the call added."""
+    step; contacts, impacts (W,), the wall contacts of the call and those of them that were
+    impacts (``collisions.collide``) added."""
 
     x: np.ndarray
     v: np.ndarray
     ctrl: np.ndarray
     t: np.ndarray
     contacts: np.ndarray
+    impacts: np.ndarray
 
 
 class Scratch(NamedTuple):
@@ -143,6 +145,7 @@ def new_work(num_envs: int, num_particles: int, dim: int, integrator: str,
     blocks = -(-num_envs // width)
     block = (blocks, num_particles, dim, width)
     lanes = Lanes(np.zeros(block), np.zeros(block), np.zeros(block), np.zeros((blocks, width)),
+                  np.zeros((blocks, width), dtype=np.int64),
                   np.zeros((blocks, width), dtype=np.int64))
     if integrator == "implicit_euler":
         implicit = new_implicit_scratch(blocks, num_particles, dim, spring_bandwidth(spring_ij))
@@ -167,7 +170,8 @@ def block_scratch(scratch, b):
 def run_substeps(model, lanes, stepping, scratch, method, width, dim):
     """``stepping.num_substeps`` substeps of ``stepping.h`` with integrator ``method`` on the
     block ``lanes`` (each array (n, d, W), lane-last), colliding with the walls after each;
-    advances ``lanes.t`` and counts wall contacts into ``lanes.contacts`` (W,).
+    advances ``lanes.t`` and counts wall contacts and impacts into ``lanes.contacts``,
+    ``lanes.impacts`` (W,).
 
     A compiled function of its own, called once per block: the integrator, the derivative
     evaluation and the forces are inlined into this small body. Inlined into the larger
@@ -177,7 +181,7 @@ def run_substeps(model, lanes, stepping, scratch, method, width, dim):
     width = literally(width)
     dim = literally(dim)
     h = stepping.h
-    t, contacts = lanes.t, lanes.contacts
+    t = lanes.t
     size = lanes.v.size
     vf, v_start = lanes.v.reshape(size), scratch.v_start.reshape(size)
     dyn = dynamics(model)
@@ -188,8 +192,8 @@ def run_substeps(model, lanes, stepping, scratch, method, width, dim):
         substep(method, dyn, lanes, h, scratch, width, dim)
         for lane in range(width):
             t[lane] += h
-        collide(model.walls, lanes.x, lanes.v, scratch.v_start, h, contacts, scratch.tmp,
-                width, dim)
+        collide(model.walls, lanes.x, lanes.v, scratch.v_start, h, lanes.contacts, lanes.impacts,
+                scratch.tmp, width, dim)
 
 
 @kernel(**LANE_FLAGS)
@@ -200,9 +204,10 @@ def advance_block(model, state, stepping, work, block, method, width, dim):
 
     A block of one system steps in place; a wider one is copied lane-last into the workspace,
     stepped there and copied back (padding lanes repeat the last system). The systems' new times
-    (s) are left in ``work.lanes.t[block]`` and their wall contacts in
-    ``work.lanes.contacts[block]``; ``state.t`` itself is not written (the env step keeps the
-    old time of a step it rolls back). Returns the number of systems in the block.
+    (s) are left in ``work.lanes.t[block]`` and their wall contacts and impacts in
+    ``work.lanes.contacts[block]``, ``work.lanes.impacts[block]``; ``state.t`` itself is not
+    written (the env step keeps the old time of a step it rolls back). Returns the number of
+    systems in the block.
     """
     method = literally(method)
     width = literally(width)
@@ -212,10 +217,11 @@ def advance_block(model, state, stepping, work, block, method, width, dim):
     first = (work.first_block + block) * width
     count = min(width, num_envs - first)
     blk = work.lanes
-    t, contacts = blk.t[block], blk.contacts[block]
+    t, contacts, impacts = blk.t[block], blk.contacts[block], blk.impacts[block]
     for lane in range(width):
         t[lane] = state.t[min(first + lane, num_envs - 1)]
         contacts[lane] = 0
+        impacts[lane] = 0
     scratch = block_scratch(work.scratch, block)
     if width == 1:  # one system steps in place
         bx = x[first].reshape((n, dim, 1))
@@ -230,7 +236,8 @@ def advance_block(model, state, stepping, work, block, method, width, dim):
                     bx[i, k, lane] = x[e, i, k]
                     bv[i, k, lane] = v[e, i, k]
                     bc[i, k, lane] = ctrl[e, i, k]
-    run_substeps(model, Lanes(bx, bv, bc, t, contacts), stepping, scratch, method, width, dim)
+    run_substeps(model, Lanes(bx, bv, bc, t, contacts, impacts), stepping, scratch, method,
+                 width, dim)
     if width > 1:
         for lane in range(count):
             for i in range(n):
@@ -257,11 +264,12 @@ def finite_and_slower_than(x, v, speed_limit):
 
 
 class Report(NamedTuple):
-    """What :func:`advance_batch` reports per system: ``contacts`` (num_envs,) int64, the wall
-    contacts of the call; ``healthy`` (num_envs,) bool, whether the state is finite with every
-    speed <= ``speed_limit`` (m/s)."""
+    """What :func:`advance_batch` reports per system: ``contacts``, ``impacts`` (num_envs,)
+    int64, the wall contacts of the call and those of them that were impacts; ``healthy``
+    (num_envs,) bool, whether the state is finite with every speed <= ``speed_limit`` (m/s)."""
 
     contacts: np.ndarray
+    impacts: np.ndarray
     healthy: np.ndarray
     speed_limit: float
 
@@ -280,6 +288,7 @@ def advance_batch(model, state, stepping, work, report, method, width, dim):
             e = first + lane
             state.t[e] = work.lanes.t[block, lane]
             report.contacts[e] = work.lanes.contacts[block, lane]
+            report.impacts[e] = work.lanes.impacts[block, lane]
             report.healthy[e] = finite_and_slower_than(state.x[e], state.v[e],
                                                        report.speed_limit)
 

@@ -88,6 +88,7 @@ class ParticleSystem:
         self.parts = self.work.split(available_cores() if self.parallel else 1)
         self.threads = BlockThreads(len(self.parts) - 1) if len(self.parts) > 1 else None
         self.contacts = np.zeros(self.num_envs, dtype=np.int64)
+        self.impacts = np.zeros(self.num_envs, dtype=np.int64)
         self.healthy = np.ones(self.num_envs, dtype=np.bool_)
         self._force = np.zeros(shape)
         self._accel = np.zeros(shape)
@@ -174,9 +175,11 @@ class ParticleSystem:
         """Advance every system by ``num_substeps`` substeps of ``h`` seconds.
 
         Collisions are resolved after every substep. Afterwards ``self.contacts`` (num_envs,)
-        holds each system's wall impacts during this call and ``self.healthy`` (num_envs,) whether
-        its state is finite with all speeds <= ``speed_limit``. ``h`` and ``num_substeps`` are
-        trusted here (the hot path); callers validate them once.
+        holds each system's wall contacts during this call, ``self.impacts`` (num_envs,) those
+        of them that were impacts (the rest were resting contacts, ``collisions.collide``), and
+        ``self.healthy`` (num_envs,) whether its state is finite with all speeds <=
+        ``speed_limit``. ``h`` and ``num_substeps`` are trusted here (the hot path); callers
+        validate them once.
         """
         run = self._run_advance
         bound = self._bound_state
@@ -192,7 +195,7 @@ class ParticleSystem:
         if a state array was replaced (the integrator, the lane width and d are compiled in)."""
         state = self.state
         stepping = lanes.Stepping(float(h), int(num_substeps))
-        report = lanes.Report(self.contacts, self.healthy, float(self.speed_limit))
+        report = lanes.Report(self.contacts, self.impacts, self.healthy, float(self.speed_limit))
 
         def args(part):
             return (self.model, state, stepping, part, report, INTEGRATORS[self.integrator].code,

@@ -82,7 +82,15 @@ class ChainReach(ChainTask):
     ``reward_ctrl = -ctrl_cost_weight * sum(action**2)`` (action after clipping).
     ``info`` holds ``distance``, ``reward_distance``, ``reward_ctrl``, ``is_success``
     (distance < ``success_radius``), and, for every task, ``energy`` (J: kinetic +
-    gravitational + spring), ``n_contacts`` (wall impacts during the step) and ``diverged``.
+    gravitational + spring), ``n_contacts`` (wall contacts during the step, summed over
+    substeps: ``n_impacts`` impacts plus ``n_resting`` resting contacts, see below) and
+    ``diverged``.
+
+    An *impact* is a particle reaching a wall fast enough to bounce (V' = V_T - k_r V_N); a
+    *resting contact* is one that the wall stops instead: a particle pressed onto the wall by the
+    forces, or arriving at under about three substeps' worth of the normal acceleration
+    (``physics.collisions.collide``). A chain lying still on the floor makes only resting
+    contacts, one per particle per substep.
 
     ## Starting State
 

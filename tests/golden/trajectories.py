@@ -28,6 +28,10 @@ SNAPSHOT_EVERY = 100
 SNAPSHOT_ROWS = 2  # envs of a batch whose snapshots are kept
 PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden.npz")
 ENV_IDS = ("particle_gym/ChainReach-v0", "particle_gym/ChainBounce-v0")
+# info entries added after the recording, left out of the digests: they split n_contacts (which
+# the digests cover) into impacts and resting contacts; tests/test_physics_collisions.py and
+# tests/test_faults.py check them
+NEWER_INFO = frozenset({"n_impacts", "n_resting"})
 VECTOR_ENVS = 70  # one full block of lanes and a padded one
 
 
@@ -127,7 +131,8 @@ def physics_case(model_name: str, integrator: str, num_envs: int) -> tuple[str, 
 
 def _info_values(info: dict) -> list:
     """The values of a single env's info in key order (numbers only)."""
-    return [info[k] for k in sorted(info) if np.isscalar(info[k]) or np.ndim(info[k]) == 0]
+    return [info[k] for k in sorted(info) if k not in NEWER_INFO
+            and (np.isscalar(info[k]) or np.ndim(info[k]) == 0)]
 
 
 def single_env_case(env_id: str, integrator: str) -> tuple[str, np.ndarray]:
@@ -155,7 +160,7 @@ def _vector_info_values(info: dict) -> list:
     """Info values where their mask is set, in key order (``final_obs`` / ``final_info`` too)."""
     out = []
     for key in sorted(info):
-        if key.startswith("_"):
+        if key.startswith("_") or key in NEWER_INFO:
             continue
         mask = info["_" + key]
         value = info[key]
