@@ -18,7 +18,7 @@ from particle_gym import register_task
 from particle_gym.envs import ChainTask
 from particle_gym.envs.params import Params, arg
 from particle_gym.envs.task import control_cost, observe_particles, record_common
-from particle_gym.physics.jit import kernel
+from particle_gym.physics.jit import LANE_FLAGS, kernel
 
 
 @dataclass(frozen=True)
@@ -46,13 +46,13 @@ class Lift(ChainTask):
                         float(p.ctrl_cost_weight), batch.obs, batch.out)
 
 
-@kernel(entry=True)
+@kernel(entry=True, **LANE_FLAGS)
 def _observe(x, v, obs):
     for e in range(x.shape[0]):
         observe_particles(e, x, v, obs)
 
 
-@kernel(entry=True)
+@kernel(entry=True, **LANE_FLAGS)
 def _score(x, v, step, lift_height, ctrl_cost_weight, obs, out):
     for e in range(x.shape[0]):
         observe_particles(e, x, v, obs)

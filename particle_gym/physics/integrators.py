@@ -151,7 +151,8 @@ def verlet_begin(dyn, lanes, scratch, width, dim):
 def verlet(dyn, lanes, h, scratch, width, dim):
     """Velocity Verlet: x <- x + h v + h^2/2 a;  v_half = v + h/2 a;
     a' = a(x, v_pred, t + h) with v_pred = v_half + h/2 a = v + h a;  v <- v_half + h/2 a';
-    a' is kept in ``scratch.a`` as the next substep's a.
+    a' is evaluated into ``scratch.a`` (a is not read after the first loop) and is the next
+    substep's a.
 
     Position-only forces never read v_pred: the method is then exactly velocity Verlet
     (symplectic, order 2). Velocity-dependent forces (spring damping, drag) see the
@@ -162,7 +163,7 @@ def verlet(dyn, lanes, h, scratch, width, dim):
     """
     size = lanes.x.size
     xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
-    vtf, a2f = scratch.vt.reshape(size), scratch.a2.reshape(size)
+    vtf = scratch.vt.reshape(size)
     t, t_stage = lanes.t, scratch.t_stage
     for j in range(size):
         xf[j] += h * vf[j] + 0.5 * h * h * af[j]
@@ -170,11 +171,10 @@ def verlet(dyn, lanes, h, scratch, width, dim):
         vtf[j] = vf[j] + 0.5 * h * af[j]
     for lane in range(width):
         t_stage[lane] = t[lane] + h
-    accelerations(dyn, lanes.x, scratch.vt, t_stage, lanes.ctrl, scratch.f, scratch.a2,
+    accelerations(dyn, lanes.x, scratch.vt, t_stage, lanes.ctrl, scratch.f, scratch.a,
                   scratch.tmp, width, dim)
     for j in range(size):
-        vf[j] += 0.5 * h * a2f[j]
-        af[j] = a2f[j]
+        vf[j] += 0.5 * h * af[j]
 
 
 # --- amplification on the linear test equation x'' = -k x - c x' ------------------------------

@@ -75,7 +75,7 @@ class Lanes(NamedTuple):
 
 
 class Scratch(NamedTuple):
-    """A block's integrator workspace: f, a, a2, x0, v0, xt, vt, acc_x, acc_v, v_start
+    """A block's integrator workspace: f, a, x0, v0, xt, vt, acc_x, acc_v, v_start
     (n, d, W) (forces, accelerations, stage and start states, RK4's sums, the substep's starting
     velocity); t_stage (W,) stage time; tmp (3, W) for the force and wall loops; implicit, an
     :class:`~particle_gym.physics.implicit.ImplicitScratch` of one system (of zero size for the
@@ -83,7 +83,6 @@ class Scratch(NamedTuple):
 
     f: np.ndarray
     a: np.ndarray
-    a2: np.ndarray
     x0: np.ndarray
     v0: np.ndarray
     xt: np.ndarray
@@ -151,7 +150,7 @@ def new_work(num_envs: int, num_particles: int, dim: int, integrator: str,
         implicit = new_implicit_scratch(blocks, num_particles, dim, spring_bandwidth(spring_ij))
     else:  # of zero size: the same type for every integrator
         implicit = new_implicit_scratch(blocks, 0, dim, 0)
-    scratch = Scratch(*[np.zeros(block) for _ in range(10)], np.zeros((blocks, width)),
+    scratch = Scratch(*[np.zeros(block) for _ in range(9)], np.zeros((blocks, width)),
                       np.zeros((blocks, 3, width)), implicit)
     return Work(lanes, scratch, 0), width
 
@@ -160,7 +159,7 @@ def new_work(num_envs: int, num_particles: int, dim: int, integrator: str,
 def block_scratch(scratch, b):
     """The :class:`Scratch` of block ``b``."""
     s = scratch
-    return Scratch(s.f[b], s.a[b], s.a2[b], s.x0[b], s.v0[b], s.xt[b], s.vt[b], s.acc_x[b],
+    return Scratch(s.f[b], s.a[b], s.x0[b], s.v0[b], s.xt[b], s.vt[b], s.acc_x[b],
                    s.acc_v[b], s.v_start[b], s.t_stage[b], s.tmp[b],
                    ImplicitScratch(s.implicit.rhs[b], s.implicit.g[b], s.implicit.diag[b],
                                    s.implicit.off[b], s.implicit.band[b], s.implicit.bandwidth))
@@ -274,7 +273,7 @@ class Report(NamedTuple):
     speed_limit: float
 
 
-@kernel(entry=True, nogil=True)
+@kernel(entry=True, nogil=True, **LANE_FLAGS)
 def advance_batch(model, state, stepping, work, report, method, width, dim):
     """Advance the systems of the blocks of ``work`` in place by ``stepping`` and fill
     ``report`` for them. Releases the GIL: threads step disjoint parts (``Work.split``)."""

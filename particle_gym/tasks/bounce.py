@@ -15,7 +15,7 @@ from particle_gym.envs.task import (
     record_common,
     snap_onto_box,
 )
-from particle_gym.physics.jit import kernel
+from particle_gym.physics.jit import LANE_FLAGS, kernel
 
 
 @dataclass(frozen=True)
@@ -170,13 +170,13 @@ def _observe_env(task, e, x, v, obs):
     return y, vy
 
 
-@kernel(entry=True)
+@kernel(entry=True, **LANE_FLAGS)
 def _observe(task, x, v, obs):
     for e in range(x.shape[0]):
         _observe_env(task, e, x, v, obs)
 
 
-@kernel(entry=True)
+@kernel(entry=True, **LANE_FLAGS)
 def _score(task, x, v, step, obs, out):
     """reward = min(apex, box_height) / target_height - ctrl_cost_weight * sum(action**2), with
     apex = y + max(v_y, 0)^2 / (2 g) the height the centre of mass would reach in free flight;

@@ -17,7 +17,7 @@ from particle_gym.envs.task import (
     record_common,
     snap_onto_box,
 )
-from particle_gym.physics.jit import kernel
+from particle_gym.physics.jit import LANE_FLAGS, kernel
 
 
 @dataclass(frozen=True)
@@ -182,13 +182,13 @@ def _observe_env(task, e, x, v, obs):
     return math.sqrt(distance2), task.wind[0] * gust
 
 
-@kernel(entry=True)
+@kernel(entry=True, **LANE_FLAGS)
 def _observe(task, x, v, obs):
     for e in range(x.shape[0]):
         _observe_env(task, e, x, v, obs)
 
 
-@kernel(entry=True)
+@kernel(entry=True, **LANE_FLAGS)
 def _score(task, x, v, step, obs, out):
     """reward = -distance - ctrl_cost_weight * sum(action**2); success while distance <
     success_radius; terminated only when diverged."""

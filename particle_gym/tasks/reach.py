@@ -16,7 +16,7 @@ from particle_gym.envs.task import (
     record_common,
     snap_onto_box,
 )
-from particle_gym.physics.jit import kernel
+from particle_gym.physics.jit import LANE_FLAGS, kernel
 
 
 @dataclass(frozen=True)
@@ -211,13 +211,13 @@ def _observe_env(task, e, x, v, obs) -> float:
     return math.sqrt(distance2)
 
 
-@kernel(entry=True)
+@kernel(entry=True, **LANE_FLAGS)
 def _observe(task, x, v, obs):
     for e in range(x.shape[0]):
         _observe_env(task, e, x, v, obs)
 
 
-@kernel(entry=True)
+@kernel(entry=True, **LANE_FLAGS)
 def _score(task, x, v, step, obs, out):
     """reward = -distance - ctrl_cost_weight * sum(action**2); success (and terminated) when
     distance < success_radius; terminated also when diverged."""
