@@ -292,5 +292,6 @@ def bind(dispatcher, args: tuple, literal_args: tuple = (), what: str = "this sc
 # arithmetic of a small chain, see docs/benchmarks.md), and ``error_model="numpy"`` (a float
 # division by zero gives inf/nan, which the envs' divergence guard catches, instead of a check on
 # every division that keeps the lane loops from being vectorised). A function compiled so must not
-# allocate arrays.
+# allocate arrays. Entry points that allocate nothing take them too: called from Python, such a
+# function unboxes each array argument without allocating a reference-counted record for it.
 LANE_FLAGS = dict(_nrt=False, error_model="numpy")
