@@ -15,8 +15,8 @@ per block.
 :data:`INTEGRATORS` maps each name to an :class:`IntegratorInfo`: its order, force evaluations
 per substep, stability limit and one-step amplification matrix on the linear test equation; the
 automatic substep rule (``substeps.py``) and the accuracy report read them from there.
-:func:`substep` picks a method's function when the caller is compiled (the method's code is a
-compile-time constant), so only the methods in use are ever compiled.
+The substep loop (``lanes.run_substeps``) is compiled per method from the ``substep`` and
+``begin`` of its entry, so only the methods in use are ever compiled.
 """
 
 from __future__ import annotations
@@ -26,8 +26,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from numba import literally, types
-from numba.extending import overload
 
 from particle_gym.physics.forces import accelerations
 from particle_gym.physics.implicit import implicit_euler
@@ -148,6 +146,12 @@ def verlet_begin(dyn, lanes, scratch, width, dim):
 
 
 @kernel(inline="always", **LANE_FLAGS)
+def nothing_to_begin(dyn, lanes, scratch, width, dim):
+    """What a method without a per-call start (all but Verlet) does before its substeps."""
+    return None
+
+
+@kernel(inline="always", **LANE_FLAGS)
 def verlet(dyn, lanes, h, scratch, width, dim):
     """Velocity Verlet: x <- x + h v + h^2/2 a;  v_half = v + h/2 a;
     a' = a(x, v_pred, t + h) with v_pred = v_half + h/2 a = v + h a;  v <- v_half + h/2 a';
@@ -244,6 +248,9 @@ class IntegratorInfo:
             kernel codes it (m = 2 for the state (x, v), 3 for Verlet's (x, v, a)); k, c
             broadcast to a common shape.
         substep: the compiled function (dyn, lanes, h, scratch, width, dim).
+        begin: the compiled function (dyn, lanes, scratch, width, dim) run once per call before
+            the substeps (Verlet's first force evaluation; :func:`nothing_to_begin` for the
+            others).
     """
 
     code: int
@@ -254,53 +261,27 @@ class IntegratorInfo:
     lanes: bool
     amplification: Callable
     substep: object
+    begin: object
 
 
 INTEGRATORS: dict[str, IntegratorInfo] = {
     # explicit Euler and midpoint amplify an undamped oscillation at every h > 0
-    "euler": IntegratorInfo(0, 1, 1, 0, 0.0, True, _exponential_sum(1), euler),
+    "euler": IntegratorInfo(0, 1, 1, 0, 0.0, True, _exponential_sum(1), euler,
+                            nothing_to_begin),
     "semi_implicit_euler": IntegratorInfo(1, 1, 1, 0, 2.0, True,
                                           _semi_implicit_euler_amplification,
-                                          semi_implicit_euler),
-    "midpoint": IntegratorInfo(2, 2, 2, 0, 0.0, True, _exponential_sum(2), midpoint),
-    "rk4": IntegratorInfo(3, 4, 4, 0, 2.0 * math.sqrt(2.0), True, _exponential_sum(4), rk4),
+                                          semi_implicit_euler, nothing_to_begin),
+    "midpoint": IntegratorInfo(2, 2, 2, 0, 0.0, True, _exponential_sum(2), midpoint,
+                               nothing_to_begin),
+    "rk4": IntegratorInfo(3, 4, 4, 0, 2.0 * math.sqrt(2.0), True, _exponential_sum(4), rk4,
+                          nothing_to_begin),
     # order 2 also with velocity-dependent forces: they are evaluated at v + h a (see verlet)
-    "verlet": IntegratorInfo(4, 2, 1, 1, 2.0, True, _verlet_amplification, verlet),
+    "verlet": IntegratorInfo(4, 2, 1, 1, 2.0, True, _verlet_amplification, verlet,
+                             verlet_begin),
     # linearised backward Euler: one force evaluation plus one Jacobian assembly and one
     # symmetric positive definite solve per substep; stable at every h (A-stable, L-stable)
     "implicit_euler": IntegratorInfo(5, 1, 1, 0, math.inf, False,
-                                     _implicit_euler_amplification, implicit_euler),
+                                     _implicit_euler_amplification, implicit_euler,
+                                     nothing_to_begin),
 }
 assert [info.code for info in INTEGRATORS.values()] == list(range(len(INTEGRATORS)))
-_BY_CODE = [info.substep for info in INTEGRATORS.values()]
-VERLET = INTEGRATORS["verlet"].code
-
-
-def substep(method, dyn, lanes, h, scratch, width, dim):
-    """One substep of integrator ``method`` (a compile-time constant code); compiled code only."""
-    raise TypeError("substep is called from compiled code only")
-
-
-@overload(substep, jit_options=LANE_FLAGS, inline="always", prefer_literal=True)
-def _substep(method, dyn, lanes, h, scratch, width, dim):
-    if not isinstance(method, types.IntegerLiteral):
-        return lambda method, dyn, lanes, h, scratch, width, dim: literally(method)
-    fn = _BY_CODE[method.literal_value]
-    return lambda method, dyn, lanes, h, scratch, width, dim: fn(
-        dyn, lanes, h, scratch, width, dim)
-
-
-def begin(method, dyn, lanes, scratch, width, dim):
-    """What ``method`` does once per call before its substeps (Verlet: its first force
-    evaluation; the others: nothing); compiled code only."""
-    raise TypeError("begin is called from compiled code only")
-
-
-@overload(begin, jit_options=LANE_FLAGS, inline="always", prefer_literal=True)
-def _begin(method, dyn, lanes, scratch, width, dim):
-    if not isinstance(method, types.IntegerLiteral):
-        return lambda method, dyn, lanes, scratch, width, dim: literally(method)
-    if method.literal_value == VERLET:
-        return lambda method, dyn, lanes, scratch, width, dim: verlet_begin(
-            dyn, lanes, scratch, width, dim)
-    return lambda method, dyn, lanes, scratch, width, dim: None

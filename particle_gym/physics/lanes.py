@@ -25,12 +25,13 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from numba import literally
+from numba import errors, literally, types
+from numba.extending import overload
 
 from particle_gym.physics.collisions import collide
 from particle_gym.physics.forces import accelerations, dynamics, energy
 from particle_gym.physics.implicit import ImplicitScratch, new_implicit_scratch, spring_bandwidth
-from particle_gym.physics.integrators import INTEGRATORS, begin, substep
+from particle_gym.physics.integrators import INTEGRATORS
 from particle_gym.physics.jit import LANE_FLAGS, kernel
 
 # Systems per block for the explicit integrators: the measured optimum on the vector env
@@ -165,34 +166,57 @@ def block_scratch(scratch, b):
                                    s.implicit.off[b], s.implicit.band[b], s.implicit.bandwidth))
 
 
-@kernel(**LANE_FLAGS)
 def run_substeps(model, lanes, stepping, scratch, method, width, dim):
     """``stepping.num_substeps`` substeps of ``stepping.h`` with integrator ``method`` on the
     block ``lanes`` (each array (n, d, W), lane-last), colliding with the walls after each;
     advances ``lanes.t`` and counts wall contacts and impacts into ``lanes.contacts``,
-    ``lanes.impacts`` (W,).
+    ``lanes.impacts`` (W,). ``method`` (an integrator's code), ``width`` = W and ``dim`` = d
+    are compile-time constants. Compiled code only.
 
     A compiled function of its own, called once per block: the integrator, the derivative
     evaluation and the forces are inlined into this small body. Inlined into the larger
     ``advance_block`` they took numba several times as long to compile.
     """
-    method = literally(method)
-    width = literally(width)
-    dim = literally(dim)
-    h = stepping.h
-    t = lanes.t
-    size = lanes.v.size
-    vf, v_start = lanes.v.reshape(size), scratch.v_start.reshape(size)
-    dyn = dynamics(model)
-    begin(method, dyn, lanes, scratch, width, dim)
-    for _ in range(stepping.num_substeps):
-        for j in range(size):
-            v_start[j] = vf[j]
-        substep(method, dyn, lanes, h, scratch, width, dim)
-        for lane in range(width):
-            t[lane] += h
-        collide(model.walls, lanes.x, lanes.v, scratch.v_start, h, lanes.contacts, lanes.impacts,
-                scratch.tmp, width, dim)
+    raise TypeError("run_substeps is called from compiled code only")
+
+
+def _substep_loop(info):
+    """:func:`run_substeps` for the integrator of ``info`` (an ``IntegratorInfo``): its
+    ``begin`` and ``substep`` are compiled into the loop (inlined where they are marked so) and
+    no other method is compiled at all. (The loop is a closure over the two functions so that
+    numba inlines them before typing: dispatching on the method's code inside one compiled body
+    had numba compile the integrator twice, once to type the dispatch and once inlined.)"""
+    begin, substep = info.begin, info.substep
+
+    def loop(model, lanes, stepping, scratch, method, width, dim):
+        h = stepping.h
+        t = lanes.t
+        size = lanes.v.size
+        vf, v_start = lanes.v.reshape(size), scratch.v_start.reshape(size)
+        dyn = dynamics(model)
+        begin(dyn, lanes, scratch, width, dim)
+        for _ in range(stepping.num_substeps):
+            for j in range(size):
+                v_start[j] = vf[j]
+            substep(dyn, lanes, h, scratch, width, dim)
+            for lane in range(width):
+                t[lane] += h
+            collide(model.walls, lanes.x, lanes.v, scratch.v_start, h, lanes.contacts,
+                    lanes.impacts, scratch.tmp, width, dim)
+
+    return loop
+
+
+_SUBSTEP_LOOPS = [_substep_loop(info) for info in INTEGRATORS.values()]
+
+
+@overload(run_substeps, jit_options=LANE_FLAGS, prefer_literal=True)
+def _run_substeps(model, lanes, stepping, scratch, method, width, dim):
+    constants = (method, width, dim)
+    if not all(isinstance(c, types.IntegerLiteral) for c in constants):
+        raise errors.TypingError("run_substeps: method, width and dim must be compile-time "
+                                 f"constants (numba.literally), got {constants}")
+    return _SUBSTEP_LOOPS[method.literal_value]
 
 
 @kernel(**LANE_FLAGS)
