@@ -227,3 +227,18 @@ def _assigned_in(module_name: str, name: str) -> bool:
         if any(isinstance(t, ast.Name) and t.id == name for t in targets):
             return True
     return False
+
+
+def test_a_kernel_that_is_not_an_entry_point_refuses_calls_from_python():
+    """Compiled without numba's Python wrapper, such a function would jump into nothing if
+    called from Python: the call and a bind are refused with a TypeError instead."""
+    import numpy as np
+
+    from particle_gym.physics.lanes import finite_and_slower_than
+
+    x = np.zeros((2, 2))
+    with pytest.raises(TypeError, match="compiled code only"):
+        finite_and_slower_than(x, x, 1.0)
+    with pytest.raises(TypeError, match="not an entry point"):
+        jit.bind(finite_and_slower_than, (x, x, 1.0))
+    assert numba.njit(lambda x: finite_and_slower_than(x, x, 1.0))(x)  # from compiled code

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 import pytest
 from scipy.optimize import brentq
@@ -24,7 +25,6 @@ from scipy.optimize import brentq
 from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
 from particle_gym.physics.forces import Dynamics
 from particle_gym.physics.implicit import assemble
-from particle_gym.physics.jit import bind
 from particle_gym.physics.lanes import Lanes, new_work
 from particle_gym.physics.substeps import (
     amplification,
@@ -395,6 +395,12 @@ def test_5_compression_through_zero_length(integrator):
     assert np.all(np.isfinite(system.energy()))
 
 
+@numba.njit
+def assemble_from_python(dyn, lanes, h, scratch, dim):
+    """``assemble`` (compiled for calls from compiled code only) called from Python."""
+    assemble(dyn, lanes, h, scratch, numba.literally(dim))
+
+
 def implicit_matrix(x, v, h, model):
     """Dense (n d, n d) matrix A and rhs ``physics.implicit.assemble`` builds (chain storage)."""
     n, d = x.shape
@@ -402,8 +408,7 @@ def implicit_matrix(x, v, h, model):
     one = Lanes(x.reshape(n, d, 1).copy(), v.reshape(n, d, 1).copy(), np.zeros((n, d, 1)),
                 np.zeros(1), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64))
     scratch = work.block_scratch(0)
-    args = (Dynamics.of(model), one, float(h), scratch, d)
-    bind(assemble, args, literal_args=(4,))(*args)  # d is compile-time
+    assemble_from_python(Dynamics.of(model), one, float(h), scratch, d)
     imp = scratch.implicit
     a = np.zeros((n * d, n * d))
     for i in range(n):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 import pytest
 
@@ -21,7 +22,6 @@ from particle_gym.physics.implicit import (
     new_implicit_scratch,
     spring_bandwidth,
 )
-from particle_gym.physics.jit import bind
 from particle_gym.physics.lanes import Lanes, new_work
 from particle_gym.physics.substeps import (
     IMPLICIT_MAX_H_OMEGA,
@@ -86,6 +86,12 @@ def fd_jacobian(model, x, v, wrt, t=0.0, eps=1e-6):
     return jac
 
 
+@numba.njit
+def implicit_euler_from_python(dyn, lanes, h, scratch, width, dim):
+    """``implicit_euler`` (compiled for calls from compiled code only) called from Python."""
+    implicit_euler(dyn, lanes, h, scratch, numba.literally(width), numba.literally(dim))
+
+
 def implicit_step(model, x, v, h, band, t=0.4):
     """One ``physics.implicit.implicit_euler`` substep from (x, v) with the matrix stored for
     block bandwidth ``band`` (any band >= the spring graph's gives the same solve)."""
@@ -96,8 +102,7 @@ def implicit_step(model, x, v, h, band, t=0.4):
         **{f: getattr(implicit, f)[0] for f in implicit._fields if f != "bandwidth"}))
     one = Lanes(x.reshape(n, d, 1).copy(), v.reshape(n, d, 1).copy(), np.zeros((n, d, 1)),
                 np.array([t]), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64))
-    args = (Dynamics.of(model), one, float(h), scratch, 1, d)
-    bind(implicit_euler, args, literal_args=(4, 5))(*args)  # width and d are compile-time
+    implicit_euler_from_python(Dynamics.of(model), one, float(h), scratch, 1, d)
     return one.x.reshape(n, d), one.v.reshape(n, d)
 
 

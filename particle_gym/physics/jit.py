@@ -40,6 +40,7 @@ import threading
 
 import numba
 from numba.core.caching import CompileResultCacheImpl, FunctionCache, _CacheLocator
+from numba.core.registry import CPUDispatcher
 
 logger = logging.getLogger("particle_gym")
 
@@ -210,14 +211,32 @@ class PackageCache(FunctionCache):
                     os.remove(os.path.join(self._cache_path, name))
 
 
+class _InnerDispatcher(CPUDispatcher):
+    """A compiled function called from compiled code only (:func:`kernel` without ``entry``):
+    numba builds it without the wrappers that let Python call it, so a call from Python is
+    refused here instead of jumping into nothing."""
+
+    def __call__(self, *args, **kwargs):
+        raise TypeError(f"{self.py_func.__qualname__} is compiled to be called from compiled "
+                        "code only (make it with kernel(entry=True) to call it from Python)")
+
+
 def kernel(fn=None, *, entry: bool = False, **flags):
     """``numba.njit(**flags)`` with the package's cache (none if :data:`CACHE_DIR` is None).
 
     ``entry``: the function is called from Python (an entry point, bound with :func:`bind`).
-    Use as ``@kernel`` or ``@kernel(entry=True, ...)``.
+    Any other function is called from compiled code only and is compiled without numba's
+    wrappers for calls from Python and through C function pointers (``no_cpython_wrapper``,
+    ``no_cfunc_wrapper``): the Python wrapper unboxes every array of every bundle argument, and
+    generating and optimising it for a function taking a whole model cost about as much as the
+    function itself (docs/benchmarks.md, "Start-up"). Use as ``@kernel`` or
+    ``@kernel(entry=True, ...)``.
     """
     def wrap(f):
-        dispatcher = numba.njit(**flags)(f)
+        wrappers = {} if entry else dict(no_cpython_wrapper=True, no_cfunc_wrapper=True)
+        dispatcher = numba.njit(**flags, **wrappers)(f)
+        if not entry:
+            dispatcher.__class__ = _InnerDispatcher
         if CACHE_DIR is not None:
             dispatcher._cache = PackageCache(f)
         dispatcher.entry = entry
@@ -277,6 +296,9 @@ def bind(dispatcher, args: tuple, literal_args: tuple = (), what: str = "this sc
     an argument's item size but not its dtype or layout: a caller must keep passing the very
     arrays it bound (updated in place) or bind again when one is replaced.
     """
+    if not getattr(dispatcher, "entry", True):
+        raise TypeError(f"{dispatcher.py_func.__qualname__} is not an entry point "
+                        "(kernel(entry=True)) and cannot be called from Python")
     signature = tuple(numba.types.literal(a) if i in literal_args else numba.typeof(a)
                       for i, a in enumerate(args))
     with announce_slow_compile(what):
