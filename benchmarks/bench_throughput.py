@@ -12,7 +12,9 @@ Side by side in one run:
   them on (``--no-serial-vector`` skips these rows);
 * Gymnasium's MuJoCo ``Swimmer-v5`` through ``gym.make`` and through
   ``gym.vector.SyncVectorEnv`` of ``--swimmer-vec`` (16) copies, and ``CartPole-v1`` through
-  ``gym.make`` and its native ``CartPoleVectorEnv`` (``gym.make_vec``), when installed.
+  ``gym.make`` and its native ``CartPoleVectorEnv`` (``gym.make_vec``), when installed
+  (``pip install -e ".[bench]"`` brings MuJoCo; without it there are no Swimmer rows and no
+  target check).
 
 Protocol: every env is built first; random actions are drawn before the timed loop (a cyclic
 buffer, uniform in the action box, or 0/1 for CartPole); each env is reset once, stepped once as
