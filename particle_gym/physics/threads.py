@@ -19,6 +19,9 @@ from __future__ import annotations
 import os
 import queue
 import threading
+import weakref
+
+_STOP = None  # put on a worker's task queue: the worker returns
 
 
 def available_cores() -> int:
@@ -33,6 +36,7 @@ class BlockThreads:
     """Runs ``entry(*args)`` for each of several argument tuples at once: the first on the
     calling thread, the others on worker threads started at the first call (and again in a
     forked child). ``run`` returns the results in order and re-raises a worker's exception.
+    The workers end when the object is garbage-collected (they hold no reference to it).
 
     Args:
         workers: worker threads, >= 1 (the caller is one more).
@@ -51,11 +55,20 @@ class BlockThreads:
         for tasks in self._tasks:
             threading.Thread(target=self._work, args=(tasks, self._done), daemon=True,
                              name="particle_gym-step").start()
+        weakref.finalize(self, self._stop, self._tasks)
+
+    @staticmethod
+    def _stop(task_queues: list[queue.SimpleQueue]) -> None:
+        for tasks in task_queues:
+            tasks.put(_STOP)
 
     @staticmethod
     def _work(tasks: queue.SimpleQueue, done: queue.SimpleQueue) -> None:
         while True:
-            index, entry, args = tasks.get()
+            task = tasks.get()
+            if task is _STOP:
+                return
+            index, entry, args = task
             try:
                 done.put((index, entry(*args), None))
             except BaseException as exc:  # noqa: BLE001 - handed to the caller
