@@ -74,15 +74,18 @@ def measure(run: Callable[[int], float], target_s: float = 0.3, repeats: int = 5
 
 
 def measure_interleaved(runs: list[Callable[[int], float]], target_s: float = 0.3,
-                        repeats: int = 5) -> list[Rate]:
+                        repeats: int = 5,
+                        setups: list[Callable[[], None] | None] | None = None) -> list[Rate]:
     """:func:`measure` for several ``runs`` at once, in rounds: every round times each run once,
     so a slow spell of the machine touches all of them rather than one (ratios between them
-    are what the benchmarks report)."""
-    ks = [calibrate(run, target_s) for run in runs]
+    are what the benchmarks report). ``setups[i]`` (untimed) runs before every call of
+    ``runs[i]``."""
+    setups = setups or [None] * len(runs)
+    ks = [calibrate(run, target_s, setup) for run, setup in zip(runs, setups, strict=True)]
     samples: list[list[tuple[float, float]]] = [[] for _ in runs]
     for _ in range(repeats):
         for i, run in enumerate(runs):
-            samples[i].append(time_once(run, ks[i]))
+            samples[i].append(time_once(run, ks[i], setups[i]))
     return [_rate(s, k) for s, k in zip(samples, ks, strict=True)]
 
 

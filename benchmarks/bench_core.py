@@ -10,8 +10,12 @@ at 1 m height with random velocities of up to 2 m/s, so it falls and bounces off
 Three things are printed:
 
 1. Agreement: the numpy step below and the compiled kernels, run from the same start for
-   ``--check-substeps`` substeps, must agree to ``--tolerance`` (max abs difference of x in m
-   and v in m/s); the script exits with status 1 if they do not.
+   ``--check-substeps`` substeps, must agree bit for bit for the explicit methods, which do the
+   same arithmetic in the same order, and for implicit Euler to ``--tolerance`` relative to the
+   state's scale (max abs difference of x over max(1 m, max |x|), of v over max(1 m/s,
+   max |v|)): the numpy side solves each substep's linear system with ``np.linalg.solve``, the
+   kernels by block Thomas elimination (a chain), and the two round differently. The script
+   exits with status 1 if they do not agree.
 2. Substeps per second for every integrator of ``particle_gym.physics.INTEGRATORS``: numpy vs
    compiled, for one system and for a batch of 1024 (compiled serial and ``parallel=True``),
    and the ratios. ``--substeps-per-call`` substeps are done per call (both sides), so the
@@ -37,7 +41,14 @@ import time
 import types
 
 import numpy as np
-from _common import fmt_rate, load_average, machine_header, measure, print_table
+from _common import (
+    fmt_rate,
+    load_average,
+    machine_header,
+    measure,
+    measure_interleaved,
+    print_table,
+)
 
 from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
 from particle_gym.physics.collisions import MAX_COLLISION_PASSES, PENETRATION_TOLERANCE
@@ -286,8 +297,13 @@ def check_agreement(model, num_envs: int, substeps: int, tolerance: float) -> li
             contacts_np += hits
         dx = float(np.abs(sys_c.x - x).max())
         dv = float(np.abs(sys_c.v - v).max())
-        ok = dx <= tolerance and dv <= tolerance and contacts_c == contacts_np and contacts_c > 0
         bitwise = np.array_equal(sys_c.x, x) and np.array_equal(sys_c.v, v)
+        # relative to the state's scale (at least 1 m, 1 m/s): the implicit solves of the two
+        # sides round differently (see the module docstring); the explicit methods must match
+        # bit for bit
+        close = (dx <= tolerance * max(1.0, float(np.abs(x).max()))
+                 and dv <= tolerance * max(1.0, float(np.abs(v).max())))
+        ok = (bitwise or (name == "implicit_euler" and close)) and contacts_c == contacts_np > 0
         rows.append([name, str(num_envs), str(substeps), f"{dx:.1e}", f"{dv:.1e}",
                      "yes" if bitwise else "no", f"{contacts_c} / {contacts_np}",
                      "ok" if ok else "FAIL"])
@@ -297,7 +313,10 @@ def check_agreement(model, num_envs: int, substeps: int, tolerance: float) -> li
 # --- 2. substeps per second ---------------------------------------------------------------------
 
 
-def rate_compiled(model, name, num_envs, parallel, per_call, args):
+def compiled_run(model, name, num_envs, parallel, per_call):
+    """(run, setup) for :func:`measure`: ``run(k)`` times k calls of ``per_call`` substeps of a
+    new ``ParticleSystem``; ``setup()`` restores bench_core's initial states, so that every
+    timed run follows the same trajectory."""
     x0, v0, ctrl = initial_state(model, num_envs)
     system = ParticleSystem(model, num_envs, name, parallel=parallel)
 
@@ -310,8 +329,23 @@ def rate_compiled(model, name, num_envs, parallel, per_call, args):
             system.step(H, per_call)
         return time.perf_counter() - start
 
+    return run, setup
+
+
+def rate_compiled(model, name, num_envs, parallel, per_call, args):
+    """(best, median) substeps/s of one compiled system or batch."""
+    run, setup = compiled_run(model, name, num_envs, parallel, per_call)
     r = measure(run, args.target_s, args.repeats, setup)
     return r.best * per_call, r.median * per_call
+
+
+def rates_serial_threaded(model, name, num_envs, per_call, args):
+    """Best substeps/s of a batch serial and threaded (``parallel=True``), timed alternately
+    run by run, so that a slow spell of the shared machine touches both rather than one."""
+    pairs = [compiled_run(model, name, num_envs, parallel, per_call) for parallel in (False, True)]
+    serial, threaded = measure_interleaved([run for run, _ in pairs], args.target_s, args.repeats,
+                                           [setup for _, setup in pairs])
+    return serial.best * per_call, threaded.best * per_call
 
 
 def rate_numpy(model, name, num_envs, per_call, args):
@@ -340,8 +374,7 @@ def substep_table(model, args, batch: int):
         c1, c1_med = rate_compiled(model, name, 1, False, k, args)
         c1_call, _ = rate_compiled(model, name, 1, False, 1, args)
         npb, _ = rate_numpy(model, name, batch, k, args)
-        cb, _ = rate_compiled(model, name, batch, False, k, args)
-        cbp, _ = rate_compiled(model, name, batch, True, k, args)
+        cb, cbp = rates_serial_threaded(model, name, batch, k, args)
         ratios[name] = (c1 / np1, cb / npb, cbp / npb)
         rows.append([name, fmt_rate(np1), fmt_rate(c1), f"({fmt_rate(c1_med)})", fmt_rate(c1_call),
                      f"{c1 / np1:.0f}x", fmt_rate(npb), fmt_rate(cb), fmt_rate(cbp),
@@ -362,8 +395,7 @@ def crossover_table(args, settings):
         model = chain_model(n_particles)
         speedups = []
         for num_envs in args.sizes:
-            serial, _ = rate_compiled(model, name, num_envs, False, per_call, args)
-            par, _ = rate_compiled(model, name, num_envs, True, per_call, args)
+            serial, par = rates_serial_threaded(model, name, num_envs, per_call, args)
             speedups.append(par / serial)
             # system-steps/s: num_envs systems each advanced by one call of per_call substeps
             rows.append([label, str(num_envs), fmt_rate(serial * num_envs / per_call),
