@@ -61,18 +61,18 @@ def semi_implicit_euler(dyn, lanes, h, scratch, width, dim):
 @kernel(inline="always", **LANE_FLAGS)
 def midpoint(dyn, lanes, h, scratch, width, dim):
     """Explicit midpoint: y <- y + h f(y + (h/2) f(y)). (Stages in a loop around one
-    derivative evaluation, which is compiled in once; stage 0 evaluates at a copy of y.)"""
+    derivative evaluation, which is compiled in once; stage 0 evaluates at y itself, the
+    later stages at the stage state in ``scratch.xt``, ``scratch.vt``.)"""
     size = lanes.x.size
     xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
     xtf, vtf = scratch.xt.reshape(size), scratch.vt.reshape(size)
     t, t_stage = lanes.t, scratch.t_stage
-    for j in range(size):
-        xtf[j] = xf[j]
-        vtf[j] = vf[j]
-    for lane in range(width):
-        t_stage[lane] = t[lane]
     for stage in range(2):
-        accelerations(dyn, scratch.xt, scratch.vt, t_stage, lanes.ctrl, scratch.f, scratch.a,
+        if stage == 0:
+            x_at, v_at, t_at = lanes.x, lanes.v, t
+        else:
+            x_at, v_at, t_at = scratch.xt, scratch.vt, t_stage
+        accelerations(dyn, x_at, v_at, t_at, lanes.ctrl, scratch.f, scratch.a,
                       scratch.tmp, width, dim)
         if stage == 0:
             for j in range(size):
@@ -92,7 +92,8 @@ def rk4(dyn, lanes, h, scratch, width, dim):
     k1 = f(y), k2 = f(y + h/2 k1), k3 = f(y + h/2 k2), k4 = f(y + h k3),
     y <- y + h/6 (k1 + 2 k2 + 2 k3 + k4); the position rates are the stage velocities.
     (Stages in a loop around one derivative evaluation, which is compiled in once; stage 0
-    evaluates at a copy of y.)"""
+    evaluates at y itself, the later stages at the stage state in ``scratch.xt``,
+    ``scratch.vt``.)"""
     size = lanes.x.size
     xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
     x0, v0 = scratch.x0.reshape(size), scratch.v0.reshape(size)
@@ -102,12 +103,12 @@ def rk4(dyn, lanes, h, scratch, width, dim):
     for j in range(size):
         x0[j] = xf[j]
         v0[j] = vf[j]
-        xtf[j] = xf[j]
-        vtf[j] = vf[j]
-    for lane in range(width):
-        t_stage[lane] = t[lane]
     for stage in range(4):
-        accelerations(dyn, scratch.xt, scratch.vt, t_stage, lanes.ctrl, scratch.f, scratch.a,
+        if stage == 0:
+            x_at, v_at, t_at = lanes.x, lanes.v, t
+        else:
+            x_at, v_at, t_at = scratch.xt, scratch.vt, t_stage
+        accelerations(dyn, x_at, v_at, t_at, lanes.ctrl, scratch.f, scratch.a,
                       scratch.tmp, width, dim)
         if stage == 0:  # k1 = f(y)
             for j in range(size):

@@ -37,6 +37,7 @@ from particle_gym.physics.jit import LANE_FLAGS, kernel
 # Systems per block for the explicit integrators: the measured optimum on the vector env
 # (docs/benchmarks.md, "Lanes").
 LANE_WIDTH = 64
+CACHE_LINE = 64  # bytes: where the workspace's arrays start (aligned_zeros)
 
 
 class State(NamedTuple):
@@ -137,6 +138,17 @@ def lane_width(num_envs: int, integrator: str) -> int:
     return LANE_WIDTH if lanes and 2 * num_envs >= LANE_WIDTH else 1
 
 
+def aligned_zeros(shape: tuple[int, ...]) -> np.ndarray:
+    """A zeroed C-contiguous float64 array of ``shape`` that starts on a 64-byte boundary (a
+    cache line). numpy aligns its arrays to 16 bytes only, and the lane loops' SIMD loads and
+    stores then straddle cache lines: measurably slower on the multi-stage methods
+    (docs/benchmarks.md, section 6)."""
+    size = math.prod(shape)
+    buffer = np.zeros(size + CACHE_LINE // 8)
+    start = (-buffer.ctypes.data % CACHE_LINE) // 8
+    return buffer[start:start + size].reshape(shape)
+
+
 def new_work(num_envs: int, num_particles: int, dim: int, integrator: str,
              spring_ij: np.ndarray) -> tuple[Work, int]:
     """(workspace, W) for stepping ``num_envs`` systems of ``num_particles`` with
@@ -144,15 +156,16 @@ def new_work(num_envs: int, num_particles: int, dim: int, integrator: str,
     width = lane_width(num_envs, integrator)
     blocks = -(-num_envs // width)
     block = (blocks, num_particles, dim, width)
-    lanes = Lanes(np.zeros(block), np.zeros(block), np.zeros(block), np.zeros((blocks, width)),
+    lanes = Lanes(aligned_zeros(block), aligned_zeros(block), aligned_zeros(block),
+                  aligned_zeros((blocks, width)),
                   np.zeros((blocks, width), dtype=np.int64),
                   np.zeros((blocks, width), dtype=np.int64))
     if integrator == "implicit_euler":
         implicit = new_implicit_scratch(blocks, num_particles, dim, spring_bandwidth(spring_ij))
     else:  # of zero size: the same type for every integrator
         implicit = new_implicit_scratch(blocks, 0, dim, 0)
-    scratch = Scratch(*[np.zeros(block) for _ in range(9)], np.zeros((blocks, width)),
-                      np.zeros((blocks, 3, width)), implicit)
+    scratch = Scratch(*[aligned_zeros(block) for _ in range(9)], aligned_zeros((blocks, width)),
+                      aligned_zeros((blocks, 3, width)), implicit)
     return Work(lanes, scratch, 0), width
 
 
