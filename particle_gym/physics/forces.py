@@ -23,6 +23,7 @@ import math
 from typing import NamedTuple
 
 import numpy as np
+from numba import literally
 
 from particle_gym.physics.jit import LANE_FLAGS, kernel
 from particle_gym.physics.model import Attractors, Drag, Gravity, Springs, Winds
@@ -116,9 +117,11 @@ def add_springs(springs, x, v, f, width, dim):
                 f[b, k, lane] += fk
 
 
-@kernel(inline="always", **LANE_FLAGS)
+@kernel(**LANE_FLAGS)
 def add_attractors(attractors, mass, x, f, tmp, width, dim):
     """Point attractors: f_i -= s m_i (x_i - c) / (|x_i - c|^2 + e^2)^1.5 (s < 0 repels)."""
+    width = literally(width)
+    dim = literally(dim)
     r2, scale = tmp[0], tmp[1]
     for c in range(attractors.strength.shape[0]):
         e2 = attractors.softening[c] * attractors.softening[c]
@@ -136,9 +139,11 @@ def add_attractors(attractors, mass, x, f, tmp, width, dim):
                     f[i, k, lane] -= scale[lane] * (x[i, k, lane] - attractors.center[c, k])
 
 
-@kernel(inline="always", **LANE_FLAGS)
+@kernel(**LANE_FLAGS)
 def add_winds(winds, t, f, tmp, width, dim):
     """Uniform time-dependent forces: f_i += base + amplitude sin(omega t + phase)."""
+    width = literally(width)
+    dim = literally(dim)
     s_t = tmp[0]
     for w in range(winds.angular_frequency.shape[0]):
         for lane in range(width):
@@ -157,7 +162,8 @@ def accelerations(dyn, x, v, t, ctrl, f, a, tmp, width, dim):
     The control force ``ctrl`` (N, held constant over a step) is the first contribution; the
     model's force bundles follow (a kind the model does not have has zero rows). Outputs ``f``
     (N) and ``a`` (m/s^2), both (n, d, W). Compiled into each caller, from one call site there
-    (a call passing the bundles costs about as much as a small chain's evaluation).
+    (a call passing the bundles costs about as much as a small chain's evaluation; the same goes
+    for the attractor and wind calls below when a model has them).
     """
     n = x.shape[0]
     # 1. clear the accumulators; the control force is the first contribution
@@ -165,12 +171,17 @@ def accelerations(dyn, x, v, t, ctrl, f, a, tmp, width, dim):
         for k in range(dim):
             for lane in range(width):
                 f[i, k, lane] = ctrl[i, k, lane]
-    # 2. every force object adds its contribution
+    # 2. every force object adds its contribution. The chain's forces are compiled in; the
+    # attractors and winds, which the stock chain scenes do not have, are functions of their own
+    # called only when the model has some: compiled into every caller of this function they
+    # made a large part of a cold compile (docs/benchmarks.md, "Start-up").
     add_gravity(dyn.gravity, dyn.mass, f, width, dim)
     add_drag(dyn.drag, v, f, width, dim)
     add_springs(dyn.springs, x, v, f, width, dim)
-    add_attractors(dyn.attractors, dyn.mass, x, f, tmp, width, dim)
-    add_winds(dyn.winds, t, f, tmp, width, dim)
+    if dyn.attractors.strength.shape[0] > 0:
+        add_attractors(dyn.attractors, dyn.mass, x, f, tmp, width, dim)
+    if dyn.winds.angular_frequency.shape[0] > 0:
+        add_winds(dyn.winds, t, f, tmp, width, dim)
     # 3. gather: dv/dt = f/m (dx/dt = v needs no copy)
     inv_mass = dyn.inv_mass
     for i in range(n):
