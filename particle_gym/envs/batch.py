@@ -179,17 +179,26 @@ class Batch:
 
     def reset_env(self, env: int, rng: np.random.Generator, options: dict | None = None) -> None:
         """Reset env ``env`` in place from its own random stream ``rng`` (options checked)."""
+        self.reset_envs([env], [rng], options)
+
+    def reset_envs(self, envs, rngs, options: dict | None = None) -> None:
+        """Reset the envs ``envs`` (indices) in place, env ``envs[j]`` from its own random stream
+        ``rngs[j]`` (options checked once); their energy budgets restart in one compiled call."""
         self.task.check_options(options)
         sys = self.system
-        self.task.reset_env(env, rng, options, sys.x[env], sys.v[env])
-        sys.t[env] = self.task.start_time(env, rng)
-        self.buffers.clipped[env] = 0.0
-        self._restart_energy_budget(env)
+        for env, rng in zip(envs, rngs, strict=True):
+            self.task.reset_env(env, rng, options, sys.x[env], sys.v[env])
+            sys.t[env] = self.task.start_time(env, rng)
+        self.buffers.clipped[envs] = 0.0
+        self._restart_energy_budgets(envs)
 
-    def _restart_energy_budget(self, env: int) -> None:
+    def _restart_energy_budgets(self, envs) -> None:
         sys, b = self.system, self.buffers
-        batch_energy(sys.model, sys.x[env:env + 1], sys.v[env:env + 1], b.energy[env:env + 1])
-        b.energy_budget[env] = b.energy[env].sum()
+        envs = np.asarray(envs, dtype=np.intp)
+        energy = np.empty((len(envs), 3))
+        batch_energy(sys.model, sys.x[envs], sys.v[envs], energy)
+        b.energy[envs] = energy
+        b.energy_budget[envs] = energy.sum(axis=1)
 
     def reset_info(self) -> dict:
         """Info of a reset: ``energy`` (J) and the ``substeps`` per step in use, per env."""
@@ -271,4 +280,4 @@ class Batch:
                              f"particle {i} (particles {too_fast.tolist()} too fast)")
         self.system.x[env] = xs
         self.system.v[env] = vs
-        self._restart_energy_budget(env)
+        self._restart_energy_budgets([env])

@@ -177,6 +177,13 @@ class ChainTask(Task):
         np.clip(x, self.scene.lower, self.scene.upper, out=x)
 
 
+def uniform_in(rng: np.random.Generator, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """A point drawn uniformly from the box [low, high) (arrays of one shape): the very numbers
+    ``rng.uniform(low, high)`` draws (numpy defines it as low + (high - low) U, U ~ [0, 1)
+    drawn in order), without the broadcasting set-up that makes that call slow for arrays."""
+    return low + (high - low) * rng.random(np.shape(low))
+
+
 # --- compiled helpers every task's scoring uses -------------------------------------------------
 
 # m: the collision pass moves a particle behind a wall back onto it, x' = x - ((x - P) . N) N,

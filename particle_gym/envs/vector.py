@@ -36,13 +36,10 @@ def _merge(infos: dict, values: dict, mask: np.ndarray) -> dict:
         return infos
     for key, value in values.items():
         if key in infos:
-            infos[key] = infos[key].copy()
-            infos[key][mask] = value[mask]
+            infos[key] = np.where(mask, value, infos[key])
             infos["_" + key] = infos["_" + key] | mask
         else:
-            array = np.zeros_like(value)
-            array[mask] = value[mask]
-            infos[key] = array
+            infos[key] = np.where(mask, value, np.zeros((), dtype=value.dtype))
             infos["_" + key] = mask.copy()
     return infos
 
@@ -154,10 +151,11 @@ class ParticleVectorEnv(VectorEnv):
             raise InvalidArgumentError("the first reset must reset every env: call reset() "
                                        "without a reset_mask first")
         self.batch.check_options(options or None)
-        for i in np.flatnonzero(mask):
+        envs = np.flatnonzero(mask)
+        for i in envs:
             if seeds[i] is not None or self._rngs[i] is None:
                 self._rngs[i], self._seeds[i] = seeding.np_random(seeds[i])
-            self.batch.reset_env(i, self._rngs[i], options or None)
+        self.batch.reset_envs(envs, [self._rngs[i] for i in envs], options or None)
         self._elapsed[mask] = 0
         self._ended[mask] = False
         self._started = True
@@ -166,8 +164,8 @@ class ParticleVectorEnv(VectorEnv):
         return self.batch.observe(), _merge({}, self.batch.reset_info(), mask)
 
     def _reset_envs(self, mask: np.ndarray) -> None:
-        for i in np.flatnonzero(mask):
-            self.batch.reset_env(i, self._rngs[i])
+        envs = np.flatnonzero(mask)
+        self.batch.reset_envs(envs, [self._rngs[i] for i in envs])
         self._elapsed[mask] = 0
 
     def step(self, actions):

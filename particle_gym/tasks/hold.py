@@ -16,6 +16,7 @@ from particle_gym.envs.task import (
     observe_particles,
     record_common,
     snap_onto_box,
+    uniform_in,
 )
 from particle_gym.physics.jit import LANE_FLAGS, kernel
 
@@ -137,7 +138,7 @@ class ChainHold(ChainTask):
 
     def reset_env(self, env, rng, options, x, v):
         super().reset_env(env, rng, options, x, v)
-        self.target[env] = rng.uniform(self.target_low, self.target_high)
+        self.target[env] = uniform_in(rng, self.target_low, self.target_high)
 
     def start_time(self, env, rng) -> float:
         return float(rng.uniform(0.0, self.period))

@@ -15,6 +15,7 @@ from particle_gym.envs.task import (
     observe_particles,
     record_common,
     snap_onto_box,
+    uniform_in,
 )
 from particle_gym.physics.jit import LANE_FLAGS, kernel
 
@@ -169,7 +170,7 @@ class ChainReach(ChainTask):
     def reset_env(self, env, rng, options, x, v):
         super().reset_env(env, rng, options, x, v)
         # the draw happens even when a target is given, so the random stream stays in step
-        target = rng.uniform(self.target_low, self.target_high)
+        target = uniform_in(rng, self.target_low, self.target_high)
         if options and "target" in options:
             target = np.asarray(options["target"], dtype=np.float64)
         self.target[env] = target
