@@ -121,22 +121,27 @@ def test_one_batch_step_per_step_and_resets_only_for_done_envs():
     env = make_vec_env(REACH, n_envs=16, seed=0, max_episode_steps=3)
     env.reset()
     batch = env.vector_env.batch
-    calls = {"step": 0, "reset_env": 0}
+    steps, reset = [0], []
+    step, reset_envs = batch.step, batch.reset_envs
 
-    def counting(name, fn):
-        def wrapped(*args, **kwargs):
-            calls[name] += 1
-            return fn(*args, **kwargs)
-        return wrapped
+    def counting_step(*args, **kwargs):
+        steps[0] += 1
+        return step(*args, **kwargs)
 
-    batch.step = counting("step", batch.step)
-    batch.reset_env = counting("reset_env", batch.reset_env)
+    def recording_resets(envs, *args, **kwargs):
+        reset.append(list(envs))
+        return reset_envs(envs, *args, **kwargs)
+
+    batch.step, batch.reset_envs = counting_step, recording_resets
     zeros = np.zeros((16, env.action_space.shape[0]), np.float32)
-    n_done = 0
+    done_envs = []
     for _ in range(7):
-        n_done += env.step(zeros)[2].sum()
-    assert calls["step"] == 7
-    assert calls["reset_env"] == n_done == 2 * 16
+        done = env.step(zeros)[2]
+        if done.any():
+            done_envs.append(np.flatnonzero(done).tolist())
+    assert steps[0] == 7
+    # the envs that ended, every 3 steps, and only they, each in one call
+    assert reset == done_envs == [list(range(16))] * 2
 
 
 def test_seed_then_reset_reproduces():
