@@ -151,21 +151,20 @@ class ParticleVectorEnv(VectorEnv):
             raise InvalidArgumentError("the first reset must reset every env: call reset() "
                                        "without a reset_mask first")
         self.batch.check_options(options or None)
-        envs = np.flatnonzero(mask)
-        for i in envs:
+        for i in np.flatnonzero(mask):
             if seeds[i] is not None or self._rngs[i] is None:
                 self._rngs[i], self._seeds[i] = seeding.np_random(seeds[i])
-        self.batch.reset_envs(envs, [self._rngs[i] for i in envs], options or None)
-        self._elapsed[mask] = 0
+        self._reset_envs(mask, options or None)
         self._ended[mask] = False
         self._started = True
         if self.render_mode == "human":
             self.render()
         return self.batch.observe(), _merge({}, self.batch.reset_info(), mask)
 
-    def _reset_envs(self, mask: np.ndarray) -> None:
+    def _reset_envs(self, mask: np.ndarray, options: dict | None = None) -> None:
+        """Reset the envs of ``mask`` from their own random streams, in one batch call."""
         envs = np.flatnonzero(mask)
-        self.batch.reset_envs(envs, [self._rngs[i] for i in envs])
+        self.batch.reset_envs(envs, [self._rngs[i] for i in envs], options)
         self._elapsed[mask] = 0
 
     def step(self, actions):
