@@ -50,6 +50,12 @@ def test_worker_exception_is_raised_in_the_caller():
 
 
 def test_workers_end_when_the_pool_is_collected():
+    # pools that earlier tests left to the collector end their threads first
+    gc.collect()
+    previous = -1
+    while previous != len(step_threads()):
+        previous = len(step_threads())
+        time.sleep(0.2)
     before = len(step_threads())
     pools = [BlockThreads(2) for _ in range(5)]
     for pool in pools:
