@@ -17,18 +17,17 @@ import pytest
 import particle_gym  # noqa: F401  (registers the ids)
 from particle_gym.envs.batch import Batch
 from particle_gym.envs.env import ParticleEnv
-from particle_gym.physics.collisions import PENETRATION_TOLERANCE
+from particle_gym.physics.collisions import TOUCH
 
 REACH = "particle_gym/ChainReach-v0"
 BOUNCE = "particle_gym/ChainBounce-v0"
 HOLD = "particle_gym/ChainHold-v0"
 IDS = (REACH, BOUNCE, HOLD)
 
-# m: how far behind a wall a returned particle may be. The collision pass moves a particle
-# behind a plane back onto it (x -= depth * N), which leaves a round-off depth of about one ulp
-# of |x|; the repeated passes stop at PENETRATION_TOLERANCE. No contact epsilon is added: the
-# chain scene's walls detect contacts at eps = 0.
-WALL_TOLERANCE = PENETRATION_TOLERANCE
+# m: how far behind a wall a returned particle may be. The contact model puts a particle that
+# arrives within TOUCH of a plane on it (x -= depth * N), which leaves a round-off depth of about
+# one ulp of |x|.
+WALL_TOLERANCE = TOUCH
 
 
 def make(env_id: str, **kwargs):

@@ -1,6 +1,6 @@
-"""Point-plane walls: the handout's detection and response on single impacts against tilted
-planes, no particle behind a wall after any substep for random high-speed impacts, contact
-counts, and bounce heights k_r^(2n) h0."""
+"""Point-plane walls: located single impacts and slow arrivals against tilted planes (the
+handout's response at the crossing time), no particle behind a wall after any substep for random
+high-speed impacts, contact counts, and bounce heights k_r^(2n) h0."""
 
 from __future__ import annotations
 
@@ -33,14 +33,13 @@ def tangent(rng, normal):
 
 # --- single impacts on arbitrary planes --------------------------------------------------------
 
-# case: (signed distance of the free-flight end point to the plane, normal speed sign,
-#        is it reflected, is it moved back onto the plane)
+# case: (signed distance of the free-flight end point to the plane, normal speed (m/s) or
+#        None for 1..20 m/s heading in, what happens)
 CASES = {
-    "behind_heading_in": (-0.003, -1.0, True, True),
-    "within_eps_heading_in": (0.005, -1.0, True, False),
-    "behind_heading_out": (-0.003, +1.0, False, True),
-    "clear_heading_in": (0.02, -1.0, False, False),
-    "within_eps_heading_out": (0.005, +1.0, False, False),
+    "crosses_and_bounces": (-0.003, None, "bounce"),
+    "crosses_slowly_and_stays": (-0.0005, 0.08, "rest"),
+    "ends_short_of_the_plane": (0.02, None, "free"),
+    "heads_out": (0.08, -5.0, "free"),
 }
 
 
@@ -48,37 +47,45 @@ CASES = {
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("case", list(CASES))
 def test_single_impact_on_tilted_plane(rng, method, dim, case):
-    signed_distance, sign, reflected, moved = CASES[case]
-    eps, h = 0.01, 0.01
+    """Without forces every integrator flies straight, so the exact path is known: a particle
+    whose free flight would end a depth D behind the plane meets it at s = h - D / |V_N| into
+    the substep and leaves with V' = V_T - k_r V_N (handout), ending at X(s) + (h - s) V'; one
+    slower than the rest speed (0.1 m/s) stops on the plane, V' = V_T, and slides on."""
+    end_distance, normal_speed, outcome = CASES[case]
+    h = 0.01
     for trial in range(8):
         unit = random_unit(rng, dim)
         normal = unit * rng.uniform(0.2, 5.0)  # any length: the builder normalises it
         point = rng.uniform(-2.0, 2.0, dim)
         kr = [0.0, 1.0][trial] if trial < 2 else float(rng.uniform(0.0, 1.0))
-        # free-flight velocity: normal part sign * (1..20) m/s, and a tangential part
-        v0 = sign * rng.uniform(1.0, 20.0) * unit + rng.uniform(-10.0, 10.0) * tangent(rng, unit)
-        x1 = point + signed_distance * unit + rng.uniform(-3.0, 3.0) * tangent(rng, unit)
+        speed = -rng.uniform(1.0, 20.0) if normal_speed is None else -normal_speed
+        v0 = speed * unit + rng.uniform(-10.0, 10.0) * tangent(rng, unit)
+        x1 = point + end_distance * unit + rng.uniform(-3.0, 3.0) * tangent(rng, unit)
         x0 = x1 - h * v0  # no forces: every integrator flies x0 -> x0 + h v0 = x1
         b = ModelBuilder(dim=dim)
         b.add_particle(x0, mass=0.3, velocity=v0)
         b.add_wall(point, normal, restitution=kr)
-        b.set_contact_epsilon(eps)
         system = ParticleSystem(b.finalize(), integrator=method)
         system.step(h, 1)
         x, v = system.x[0, 0], system.v[0, 0]
-        # handout: V_N = (N . V) N, V_T = V - V_N, V' = V_T - k_r V_N
         v_n = (unit @ v0) * unit
         v_t = v0 - v_n
-        v_expected = v_t - kr * v_n if reflected else v0
-        x_expected = x1 - ((x1 - point) @ unit) * unit if moved else x1
+        if outcome == "free":
+            v_expected, x_expected = v0, x1
+        else:
+            s = h - end_distance / (unit @ v0)  # the crossing time into the substep
+            at_wall = x0 + s * v0
+            v_expected = v_t - kr * v_n if outcome == "bounce" else v_t
+            x_expected = at_wall + (h - s) * v_expected
         np.testing.assert_allclose(v, v_expected, **TOL)
         np.testing.assert_allclose(x, x_expected, **TOL)
-        assert system.contacts[0] == int(reflected)
-        if reflected:  # the normal speed is scaled by k_r and reversed, the tangent kept
-            assert v @ unit == pytest.approx(-kr * (v0 @ unit), abs=1e-12)
-            np.testing.assert_allclose(v - (v @ unit) * unit, v_t, **TOL)
-        if moved:
+        assert system.impacts[0] == int(outcome == "bounce")
+        assert system.fixes[0] == 0
+        if outcome == "rest":  # held on the plane: a resting contact in the substep
             assert abs((x - point) @ unit) < 1e-12
+            assert system.contacts[0] == 1
+        else:
+            assert system.contacts[0] == system.impacts[0] or kr == 0.0
 
 
 # --- random high-speed impacts -----------------------------------------------------------------
@@ -190,16 +197,17 @@ def apex_heights(method, h, kr=0.8, h0=1.0, t_end=3.0):
     for _ in range(int(round(t_end / h))):
         system.step(h, 1)
         vy = system.v[0, 0, 1]
-        if vy_before > 0.0 >= vy:
-            apexes.append(system.x[0, 0, 1])
+        if vy_before > 0.0 >= vy:  # the apex from this substep's state: y + v_y^2 / (2 g)
+            apexes.append(system.x[0, 0, 1] + vy * vy / (2.0 * 9.81))
         vy_before = vy
     return np.array(apexes[:4])
 
 
 @pytest.mark.parametrize("method", ["semi_implicit_euler", "rk4"])
 def test_bounce_heights_are_kr_squared_powers(method):
-    """After n bounces the apex is k_r^(2n) h0. The wall is resolved at the end of a substep,
-    so the impact time and speed carry an O(h) error: the relative error must fall with h."""
+    """After n bounces the apex is k_r^(2n) h0. The impacts are located in time, so what is
+    left is the flight: exact for rk4 under constant gravity, first order for semi-implicit
+    Euler (whose error must fall with h)."""
     kr, h0 = 0.8, 1.0
     expected = kr ** (2 * np.arange(1, 5)) * h0
     errors = {}
@@ -208,30 +216,31 @@ def test_bounce_heights_are_kr_squared_powers(method):
         assert apexes.shape == (4,)
         errors[h] = np.abs(apexes / expected - 1.0)
     print(method, errors)
-    assert errors[1e-4].max() < 3e-3  # measured 0.8e-3 (semi-implicit), 1.8e-3 (rk4)
-    assert errors[1e-4].max() < errors[1e-3].max() / 3.0
+    if method == "rk4":
+        assert errors[1e-3].max() < 1e-9
+    else:
+        assert errors[1e-4].max() < errors[1e-3].max() / 5.0
 
 
 @pytest.mark.parametrize("method", INTEGRATOR_NAMES)
 def test_a_dropped_ball_makes_impacts_then_resting_contacts(method):
-    """Dropped from 0.2 m onto a floor with k_r = 0.5: its apexes fall as k_r^(2n) 0.2 m, and
-    each landing is one impact until the ball falls from less than the resting rule's
-    4.5 g h^2 (0.044 mm at h = 1 ms); from then on it lies on the floor, making resting contacts
-    only."""
-    b = ModelBuilder(dim=2)
-    b.add_particle([0.0, 0.2], mass=1.0)
-    b.add_gravity([0.0, -9.81])
-    b.add_wall([0.0, 0.0], [0.0, 1.0], restitution=0.5)
-    system = ParticleSystem(b.finalize(), num_envs=1, integrator=method)
-    h = 1e-3
-    system.step(h, 3000)
-    # falls from 0.2 * 0.25^n m, n = 0 .. 6, are above 0.044 mm: 7 impacts in exact arithmetic;
-    # the O(h) impact speeds of the end-of-substep rule can move the last one or two
-    assert 5 <= system.impacts[0] <= 10
-    assert system.contacts[0] > system.impacts[0]
-    system.step(h, 500)  # lying on the floor
-    # one resting contact per substep; explicit Euler's position lags a substep, so its particle
-    # reaches the plane (and is stopped there) every other substep
-    assert system.impacts[0] == 0
-    assert system.contacts[0] == (250 if method == "euler" else 500)
-    assert system.x[0, 0, 1] == pytest.approx(0.0, abs=1e-12)
+    """Dropped from 0.2 m onto a floor with k_r = 0.5: it lands at sqrt(2 g 0.2) = 1.98 m/s and
+    each bounce halves that, so with a rest speed of 0.1 m/s landings 1 .. 5 are impacts and
+    landing 6 (0.062 m/s) stops it (with 1.5 m/s, only the first is an impact); from then on it
+    lies on the floor, making one resting contact per substep and no impact."""
+    for rest_speed, impacts in ((0.1, 5), (1.5, 1)):
+        b = ModelBuilder(dim=2)
+        b.set_rest_speed(rest_speed)
+        b.add_particle([0.0, 0.2], mass=1.0)
+        b.add_gravity([0.0, -9.81])
+        b.add_wall([0.0, 0.0], [0.0, 1.0], restitution=0.5)
+        system = ParticleSystem(b.finalize(), num_envs=1, integrator=method)
+        h = 1e-3
+        system.step(h, 3000)
+        assert system.impacts[0] == impacts
+        assert system.contacts[0] > system.impacts[0]
+        system.step(h, 500)  # lying on the floor
+        assert system.impacts[0] == 0
+        assert system.contacts[0] == 500
+        assert system.fixes[0] == 0
+        assert system.x[0, 0, 1] == 0.0 and system.v[0, 0, 1] == 0.0

@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.optimize import brentq
 
 from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
 
@@ -30,18 +31,24 @@ def random_scene(rng: np.random.Generator, dim: int, num_particles: int = 6) -> 
     springs = [(i, j, float(rng.uniform(10.0, 100.0)), float(rng.uniform(0.0, 1.0)),
                 float(rng.uniform(0.5, 1.5) * np.linalg.norm(x[i] - x[j])))
                for i, j in pairs if i < n and j < n]
+    v = rng.normal(0.0, 1.0, (n, dim))
     walls = []
     for k in range(3):
+        # every particle in front of the wall; the nearest one 4 mm (k = 0: it crosses within
+        # the first 10 ms substep), 2 cm (k = 1: later) and 30 cm (k = 2: not at all) away and
+        # heading for it at about 3 m/s
         normal = rng.normal(size=dim)  # not unit: the builder normalises it
         unit = normal / np.linalg.norm(normal)
-        # through particle k, offset so it is just behind (k = 0), inside eps (k = 1) or clear
-        offset = [0.004, -0.01, -0.3][k]
-        walls.append((list(x[k] + offset * unit), list(normal), float(rng.uniform(0.0, 1.0))))
+        nearest = int(np.argmin(x @ unit))
+        v[nearest] = 3.0 * (-unit + rng.normal(0.0, 0.2, dim))
+        offset = [0.004, 0.02, 0.3][k]
+        walls.append((list(x[nearest] - offset * unit), list(normal),
+                      float(rng.uniform(0.0, 1.0))))
     return dict(
         dim=dim,
         mass=list(rng.uniform(0.1, 2.0, n)),
         x=x.tolist(),
-        v=rng.normal(0.0, 1.0, (n, dim)).tolist(),
+        v=v.tolist(),
         ctrl=rng.normal(0.0, 0.5, (n, dim)).tolist(),
         gravity=[list(rng.normal(0.0, 5.0, dim)), list(rng.normal(0.0, 1.0, dim))],
         drag=[0.3, 0.05],
@@ -51,7 +58,6 @@ def random_scene(rng: np.random.Generator, dim: int, num_particles: int = 6) -> 
         winds=[(list(rng.normal(size=dim)), list(rng.normal(size=dim)), 1.3, 0.4),
                (list(rng.normal(size=dim)), list(rng.normal(size=dim)), 0.0, -1.0)],
         walls=walls,  # (point, normal, restitution)
-        eps=0.02,
     )
 
 
@@ -72,7 +78,6 @@ def build(scene: dict, walls: bool = True):
     if walls:
         for p, normal, kr in scene["walls"]:
             b.add_wall(p, normal, restitution=kr)
-        b.set_contact_epsilon(scene["eps"])
     return b.finalize()
 
 
@@ -106,80 +111,87 @@ def oracle_forces(scene: dict, x, v, t: float, ctrl) -> np.ndarray:
     return np.array(f)
 
 
-def oracle_accel(scene, x, v, t, ctrl):
-    return oracle_forces(scene, x, v, t, ctrl) / np.array(scene["mass"])[:, None]
+def oracle_accel(scene, x, v, t, ctrl, held=()):
+    """f/m, then the contact force of each held (particle, wall): a <- a - min(a . N, 0) N."""
+    a = oracle_forces(scene, x, v, t, ctrl) / np.array(scene["mass"])[:, None]
+    for i, w in held:
+        unit = unit_normal(scene, w)
+        a[i] -= min(a[i] @ unit, 0.0) * unit
+    return a
 
 
-def oracle_collide(scene, x, v, v_start, h):
-    """Collisions at the end of a substep of ``h`` s, particle by particle (they are
-    independent), walls in the order they were added; ``v_start`` is the velocity at the start
-    of the substep.
-
-    Handout detection and response V' = V_T - k_r V_N, with the two refinements documented in
-    ``physics.collisions.collide``: V_N is the normal speed at the wall,
-    |V_N,wall|^2 = V_N^2 - 2 a_N D for a particle found a depth D behind it
-    (a_N = N.(V - V_start)/h), and resting contact (k_r = 0) when that is <= 0 or the inbound
-    speed is at most 3 times what the substep added.
-    Then, for walls meeting at less than 90 degrees, passes over the walls repeat until the
-    particle is behind none (by more than 1e-12 m)."""
-    x, v = x.copy(), v.copy()
-    contacts = 0
-    walls = [(np.array(p), np.array(nr) / np.linalg.norm(nr), kr) for p, nr, kr in scene["walls"]]
-    for i in range(x.shape[0]):
-        for p, nrm, kr in walls:
-            depth = (x[i] - p) @ nrm
-            if depth < scene["eps"] and nrm @ v[i] < 0.0:  # within eps and heading in
-                vn = nrm @ v[i]
-                v_t = v[i] - vn * nrm  # V_T = V - V_N
-                dvn = nrm @ (v[i] - v_start[i])  # a_N h
-                wall_speed2 = vn ** 2 - 2.0 * (dvn / h) * depth if depth < 0.0 else vn ** 2
-                resting = wall_speed2 <= 0.0 or vn >= 3.0 * dvn
-                v[i] = v_t + (0.0 if resting else kr * np.sqrt(wall_speed2)) * nrm
-                contacts += 1
-            if depth < 0.0:
-                x[i] = x[i] - depth * nrm  # back onto the plane
-        for _ in range(64):
-            moved = False
-            for p, nrm, kr in walls:
-                depth = (x[i] - p) @ nrm
-                if depth < -1e-12:
-                    moved = True
-                    if nrm @ v[i] < 0.0:  # a repeated pass adds no contact
-                        v_n = (nrm @ v[i]) * nrm
-                        v[i] = v[i] - v_n - kr * v_n
-                    x[i] = x[i] - depth * nrm
-            if not moved:
-                break
-    return x, v, contacts
+def unit_normal(scene, w):
+    normal = np.array(scene["walls"][w][1])
+    return normal / np.linalg.norm(normal)
 
 
-def oracle_substep(scene, method, x, v, t, ctrl, h):
-    """One substep of ``method`` from its textbook definition on y = [x, v], then collisions."""
-    acc = lambda x_, v_, t_: oracle_accel(scene, x_, v_, t_, ctrl)  # noqa: E731
+def depth(scene, x, i, w):
+    """(X_i - P_w) . N_w, m."""
+    return (np.array(x[i]) - np.array(scene["walls"][w][0])) @ unit_normal(scene, w)
+
+
+def free_step(scene, method, x, v, t, ctrl, h, held):
+    """One substep of ``method`` from its textbook definition on y = [x, v], walls' holds
+    included in the accelerations."""
+    acc = lambda x_, v_, t_: oracle_accel(scene, x_, v_, t_, ctrl, held)  # noqa: E731
     if method == "euler":  # y <- y + h f(y)
-        x1, v1 = x + h * v, v + h * acc(x, v, t)
-    elif method == "semi_implicit_euler":  # v <- v + h a(x, v); x <- x + h v_new
+        return x + h * v, v + h * acc(x, v, t)
+    if method == "semi_implicit_euler":  # v <- v + h a(x, v); x <- x + h v_new
         v1 = v + h * acc(x, v, t)
-        x1 = x + h * v1
-    elif method == "midpoint":  # y <- y + h f(y + h/2 f(y))
+        return x + h * v1, v1
+    if method == "midpoint":  # y <- y + h f(y + h/2 f(y))
         xm, vm = x + 0.5 * h * v, v + 0.5 * h * acc(x, v, t)
-        x1, v1 = x + h * vm, v + h * acc(xm, vm, t + 0.5 * h)
-    elif method == "rk4":  # y <- y + h/6 (k1 + 2 k2 + 2 k3 + k4)
+        return x + h * vm, v + h * acc(xm, vm, t + 0.5 * h)
+    if method == "rk4":  # y <- y + h/6 (k1 + 2 k2 + 2 k3 + k4)
         k1x, k1v = v, acc(x, v, t)
         k2x, k2v = v + 0.5 * h * k1v, acc(x + 0.5 * h * k1x, v + 0.5 * h * k1v, t + 0.5 * h)
         k3x, k3v = v + 0.5 * h * k2v, acc(x + 0.5 * h * k2x, v + 0.5 * h * k2v, t + 0.5 * h)
         k4x, k4v = v + h * k3v, acc(x + h * k3x, v + h * k3v, t + h)
-        x1 = x + h / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x)
-        v1 = v + h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
-    elif method == "verlet":
+        return (x + h / 6.0 * (k1x + 2.0 * k2x + 2.0 * k3x + k4x),
+                v + h / 6.0 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v))
+    if method == "verlet":
         # velocity Verlet: x1 = x + h v + h^2/2 a0, v1 = v + h/2 (a0 + a1); the velocity-dependent
         # forces in a1 see the Euler-predicted v + h a0 (documented in physics.integrators.verlet)
         a0 = acc(x, v, t)
         x1 = x + h * v + 0.5 * h * h * a0
-        v1 = v + 0.5 * h * (a0 + acc(x1, v + h * a0, t + h))
-    else:
-        raise AssertionError(method)
-    return oracle_collide(scene, x1, v1, v, h)
+        return x1, v + 0.5 * h * (a0 + acc(x1, v + h * a0, t + h))
+    raise AssertionError(method)
+
+
+def oracle_substep(scene, method, x, v, t, ctrl, h, rest_speed=0.1):
+    """One substep with the walls' contact model, from its definition: step; if a particle
+    ends behind a wall, find the earliest time s at which one meets its wall (the root of its
+    depth along the method's step from the restart, by brentq to round-off), restart there
+    after the handout's response V' = V_T - k_r V_N (or V' = V_T, held on the plane, if it
+    arrives at most ``rest_speed`` fast). Returns (x, v, impacts)."""
+    pairs = [(i, w) for i in range(x.shape[0]) for w in range(len(scene["walls"]))]
+    impacts = 0
+    left = h
+    while True:
+        held = [(i, w) for i, w in pairs
+                if depth(scene, x, i, w) <= 1e-12 and v[i] @ unit_normal(scene, w) <= 1e-9]
+        x1, v1 = free_step(scene, method, x, v, t, ctrl, left, held)
+        crossing = [(i, w) for i, w in pairs if depth(scene, x1, i, w) < -1e-12]
+        if not crossing:
+            return x1, v1, impacts
+        def depth_after(s, i, w, x=x, v=v, t=t, held=held):
+            return depth(scene, free_step(scene, method, x, v, t, ctrl, s, held)[0], i, w)
+
+        times = {(i, w): brentq(depth_after, 0.0, left, args=(i, w), xtol=1e-18, rtol=1e-15)
+                 for i, w in crossing}
+        (i, w), s = min(times.items(), key=lambda item: item[1])
+        x, v = free_step(scene, method, x, v, t, ctrl, s, held)
+        x, v = x.copy(), v.copy()
+        unit = unit_normal(scene, w)
+        x[i] -= depth(scene, x, i, w) * unit  # exactly on the plane
+        vn = v[i] @ unit
+        kr = scene["walls"][w][2]
+        if -vn > rest_speed:
+            v[i] -= (1.0 + kr) * vn * unit
+            impacts += 1
+        else:
+            v[i] -= vn * unit
+        t, left = t + s, left - s
 
 
 # --- kernels against the oracle --------------------------------------------------------------
@@ -227,11 +239,11 @@ def test_one_substep_with_collisions_equals_oracle(rng, method, dim):
     system.t[:] = t0
     x0, v0 = system.x[0].copy(), system.v[0].copy()
     system.step(h, 1)
-    x1, v1, contacts = oracle_substep(scene, method, x0, v0, t0, np.array(scene["ctrl"]), h)
-    assert contacts >= 1  # the scene is built so that walls act in this substep
+    x1, v1, impacts = oracle_substep(scene, method, x0, v0, t0, np.array(scene["ctrl"]), h)
+    assert impacts >= 1  # the scene is built so that a wall acts in this substep
     np.testing.assert_allclose(system.x[0], x1, **TOL)
     np.testing.assert_allclose(system.v[0], v1, **TOL)
-    assert system.contacts[0] == contacts
+    assert system.impacts[0] == impacts
     assert system.t[0] == pytest.approx(t0 + h, abs=1e-15)
 
 

@@ -169,13 +169,13 @@ def test_wall_normal_is_normalised():
 
 
 @pytest.mark.parametrize("epsilon, pattern", [
-    (-1e-3, r"contact_epsilon must be in \[0, inf\), got -0\.001"),
-    (NAN, r"contact_epsilon must be a finite real number .*got nan"),
-    (INF, r"contact_epsilon must be a finite real number .*got inf"),
+    (-1e-3, r"rest_speed must be in \[0, inf\), got -0\.001"),
+    (NAN, r"rest_speed must be a finite real number .*got nan"),
+    (INF, r"rest_speed must be a finite real number .*got inf"),
 ])
-def test_bad_contact_epsilon(epsilon, pattern):
+def test_bad_rest_speed(epsilon, pattern):
     with pytest.raises(ValueError, match=pattern):
-        ModelBuilder(dim=2).set_contact_epsilon(epsilon)
+        ModelBuilder(dim=2).set_rest_speed(epsilon)
 
 
 # --- force fields ----------------------------------------------------------------------------

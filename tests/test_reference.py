@@ -26,6 +26,9 @@ from particle_gym.physics import ModelBuilder
 G = 9.81
 POS = 1e-10  # m (and m/s): see the module docstring
 TIME = 1e-9  # s
+# m/s: the rest speed the scenes below were laid out for (slow arrivals at a few cm/s, bounces
+# above); the walls' default, 1 m/s, is checked in test_the_closed_form_bounce_count
+REST = 0.1
 
 
 def scene(model, x0, v0, controls, ctrl_dt=0.05):
@@ -35,6 +38,7 @@ def scene(model, x0, v0, controls, ctrl_dt=0.05):
 def ball_model(walls, restitution=0.8, mass=0.1):
     """One particle under gravity; ``walls``: [(point, normal)]."""
     b = ModelBuilder(dim=2)
+    b.set_rest_speed(REST)
     b.add_particle([0.0, 0.0], mass)
     b.add_gravity([0.0, -G])
     for point, normal in walls:
@@ -58,7 +62,7 @@ def test_a_block_slides_on_the_floor_under_a_push(drag):
 
 
 @pytest.mark.parametrize("kr, rest_speed", [(0.8, ref.REST_SPEED), (0.5, ref.REST_SPEED),
-                                            (0.8, 1.0)])
+                                            (0.8, 0.1), (0.5, 0.1)])
 def test_a_dropped_ball_bounces_the_closed_form_number_of_times_then_rests(kr, rest_speed):
     r = accuracy.drop_check(kr, 1.0, rest_speed)
     assert r["bounces"] == r["expected_bounces"] > 0
@@ -69,8 +73,11 @@ def test_a_dropped_ball_bounces_the_closed_form_number_of_times_then_rests(kr, r
 
 
 def test_the_closed_form_bounce_count():
-    # u_n = 0.8^n sqrt(2 g) > 0.1 m/s for n = 0..16; u_17 = 0.0997 m/s
-    assert accuracy.drop_check()["expected_bounces"] == 17
+    # u_n = 0.8^n sqrt(2 g) > 1 m/s (the default rest speed) for n = 0..6, u_7 = 0.93 m/s;
+    # > 0.1 m/s for n = 0..16, u_17 = 0.0997 m/s
+    assert ref.REST_SPEED == 1.0
+    assert accuracy.drop_check()["expected_bounces"] == 7
+    assert accuracy.drop_check(rest_speed=0.1)["expected_bounces"] == 17
 
 
 @pytest.mark.parametrize("theta", [30.0, 60.0])
@@ -181,6 +188,7 @@ def test_zero_restitution_ends_an_impact_in_contact():
 def test_a_flat_chain_dropped_on_the_floor_bounces_as_one_then_lies_there():
     # no drag, springs horizontal: every particle falls as a lone ball, all at the same time
     b = ModelBuilder(dim=2)
+    b.set_rest_speed(REST)
     for i in range(4):
         b.add_particle([0.2 * i, 1.0], 0.1)
     for i in range(3):
@@ -190,7 +198,7 @@ def test_a_flat_chain_dropped_on_the_floor_bounces_as_one_then_lies_there():
     model = b.finalize()
     r = ref.solve(scene(model, model.initial_position, np.zeros((4, 2)),
                         np.zeros((100, 4, 2))))
-    assert r.impacts == 4 * accuracy.drop_check()["expected_bounces"]
+    assert r.impacts == 4 * accuracy.drop_check(rest_speed=REST)["expected_bounces"]
     assert r.resting_arrivals == 4 and r.liftoffs == 0
     times = np.array([e.t for e in r.events]).reshape(-1, 4)
     assert np.all(times == times[:, :1])  # handled together
@@ -218,12 +226,17 @@ def test_the_drag_floor_scene_slides_in_contact_and_its_centre_of_mass_is_exact(
     assert np.abs(r.x - finer.x).max() < POS
 
 
-def test_the_wall_scenes_have_only_bounces():
-    assert (ref.solve(bounce()).impacts, ref.solve(env_default()).impacts) == (10, 4)
-    for s in (bounce(), env_default()):
-        r = ref.solve(s)
-        assert r.resting_arrivals == r.liftoffs == 0
-        assert all(c == frozenset() for c in r.contacts)
+def test_the_wall_scenes_events():
+    # at the walls' 1 m/s rest speed: env_default has 4 bounces; in bounce, one of its 10
+    # arrivals is slow (it stops, then the chain pulls it off again)
+    r = ref.solve(env_default())
+    assert (r.impacts, r.resting_arrivals, r.liftoffs) == (4, 0, 0)
+    assert all(c == frozenset() for c in r.contacts)
+    r = ref.solve(bounce())
+    assert (r.impacts, r.resting_arrivals, r.liftoffs) == (9, 1, 1)
+    # at 0.1 m/s all 10 are bounces
+    r = ref.solve(bounce(), rest_speed=REST)
+    assert (r.impacts, r.resting_arrivals, r.liftoffs) == (10, 0, 0)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -232,7 +245,7 @@ def test_the_env_chain_thrashing_on_the_floor_keeps_the_contact_rules(seed):
     # (above m g = 0.98 N): bounces, slow arrivals and lift-offs all happen
     s = env_default(duration=1.0, seed=seed)
     s.x0[:, 1] = 0.0
-    r = ref.solve(s)
+    r = ref.solve(s, rest_speed=REST)
     assert r.impacts > 10 and r.resting_arrivals > 4 and r.liftoffs > 0
     normal = s.model.wall_normal
     offset = (s.model.wall_point * normal).sum(axis=1)
@@ -243,7 +256,7 @@ def test_the_env_chain_thrashing_on_the_floor_keeps_the_contact_rules(seed):
             assert abs(depth[i, w]) < 1e-15 and abs(v[i] @ normal[w]) < 1e-15
     # the same events in the same order at a 10x tighter tolerance, and the same trajectory
     # (measured: 1e-12 m, event times within 1e-11 s)
-    finer = ref.solve(s, 1e-13)
+    finer = ref.solve(s, 1e-13, rest_speed=REST)
     assert ([(e.kind, e.particle, e.wall) for e in r.events]
             == [(e.kind, e.particle, e.wall) for e in finer.events])
     assert max(abs(e.t - f.t) for e, f in zip(r.events, finer.events, strict=True)) < TIME

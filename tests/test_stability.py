@@ -406,7 +406,8 @@ def implicit_matrix(x, v, h, model):
     n, d = x.shape
     work, _ = new_work(1, n, d, "implicit_euler", model.spring_ij)
     one = Lanes(x.reshape(n, d, 1).copy(), v.reshape(n, d, 1).copy(), np.zeros((n, d, 1)),
-                np.zeros(1), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64))
+                np.zeros(1), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64),
+                np.zeros(1, dtype=np.int64))
     scratch = work.block_scratch(0)
     assemble_from_python(Dynamics.of(model), one, float(h), scratch, d)
     imp = scratch.implicit
@@ -708,13 +709,11 @@ def test_8_chain_on_the_floor_comes_to_rest_without_jitter_or_sinking(rng, integ
     print(f"{integrator} ({substeps} substeps): heights in [{heights.min():.2e}, "
           f"{heights.max():.2e}] m, max |v_y| {np.abs(vy).max():.2e} m/s")
     assert heights.min() >= 0.0  # no sinking
-    if integrator == "euler":
-        # explicit Euler gains energy in every flight (its position lags a substep); that
-        # balances k_r at arrival speeds ~5 g h: a hop of at most (5 g h)^2 / (2 g) remains
-        assert heights.max() <= 12.5 * 9.81 * h * h
-        return
+    # held on the floor (every integrator, explicit Euler too: its particles are held from the
+    # slow arrival on, so its lagging position no longer makes them hop)
     assert heights.max() < 1e-12  # lying on the floor ...
-    assert np.abs(vy).max() < 1e-12  # ... still (k_r g h = 0.08 m/s if it hopped)
+    assert np.abs(vy).max() < 1e-12  # ... still
+    assert system.impacts[0] == 0 and system.contacts[0] == 6 * substeps  # resting contacts
 
 
 @pytest.mark.parametrize("integrator", ALL)

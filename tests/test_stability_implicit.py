@@ -24,7 +24,6 @@ from particle_gym.physics.implicit import (
 )
 from particle_gym.physics.lanes import Lanes, new_work
 from particle_gym.physics.substeps import (
-    IMPLICIT_MAX_H_OMEGA,
     auto_substeps,
     frequency_bounds,
     stable_step,
@@ -101,7 +100,8 @@ def implicit_step(model, x, v, h, band, t=0.4):
     scratch = work.block_scratch(0)._replace(implicit=implicit._replace(
         **{f: getattr(implicit, f)[0] for f in implicit._fields if f != "bandwidth"}))
     one = Lanes(x.reshape(n, d, 1).copy(), v.reshape(n, d, 1).copy(), np.zeros((n, d, 1)),
-                np.array([t]), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64))
+                np.array([t]), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64),
+                np.zeros(1, dtype=np.int64))
     implicit_euler_from_python(Dynamics.of(model), one, float(h), scratch, 1, d)
     return one.x.reshape(n, d), one.v.reshape(n, d)
 
@@ -261,8 +261,8 @@ def test_auto_substeps_counts():
         0.05 * math.sqrt(1e5) / (0.5 * 2.0 * math.sqrt(2.0)))
     assert auto_substeps(two_particles(5e4), "verlet", 0.05) == math.ceil(
         0.05 * math.sqrt(1e5) / (0.5 * 2.0))
-    assert auto_substeps(two_particles(5e4), "implicit_euler", 0.05) == math.ceil(
-        0.05 * math.sqrt(1e5) / IMPLICIT_MAX_H_OMEGA)
+    # stable at every step, and the walls are inside its solve: one substep
+    assert auto_substeps(two_particles(5e4), "implicit_euler", 0.05) == 1
     assert auto_substeps(two_particles(5e4), "rk4", 0.05, safety=1.0) < auto_substeps(
         two_particles(5e4), "rk4", 0.05)
 

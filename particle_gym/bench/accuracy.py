@@ -478,59 +478,58 @@ def recommend(runs: list[Run]) -> Run | None:
 
 
 def recommendation(scenes, runs_by_scene) -> list[str]:
-    """The envs' default integrator and substeps, chosen on ``env_free`` (the envs' dynamics
-    without walls: the part the integrator decides), with what it gives on ``env_default``."""
-    if "env_free" not in runs_by_scene:
+    """The envs' default integrator and substeps, chosen on ``env_default`` (the envs' chain
+    with its walls), with what it gives on ``env_free`` (the same without walls)."""
+    if "env_default" not in runs_by_scene:
         return []
-    runs = runs_by_scene["env_free"]
+    runs = runs_by_scene["env_default"]
     best = recommend(runs)
     lines = ["## Recommended default for the chain envs", ""]
     if best is None:
         return lines + [f"No run of {RECOMMEND_FROM} reached {RECOMMEND_TARGET:g} m on "
-                        "`env_free`.", ""]
+                        "`env_default`.", ""]
     lines += [
-        f"Rule: on `env_free` (the envs' default chain with random actions, without walls), the "
-        f"fastest run (runs within {TIME_TIE - 1:.0%} of the fastest wall time count as tied, "
-        "the tie going to the smaller error: repeated timings on the shared machine vary by "
-        f"~5 %) with a final-time position error <= {RECOMMEND_TARGET:g} m after 1 s (a "
+        "Rule: on `env_default` (the envs' default chain with random actions and its walls), "
+        f"the fastest run (runs within {TIME_TIE - 1:.0%} of the fastest wall time count as "
+        "tied, the tie going to the smaller error: repeated timings on the shared machine vary "
+        f"by ~5 %) with a final-time position error <= {RECOMMEND_TARGET:g} m after 1 s (a "
         "fiftieth of the envs' 5 cm reset noise, a hundredth of ChainReach's 0.1 m success "
         "radius), among the integrators that `substeps=\"auto\"` keeps stable at any stiffness "
-        f"({', '.join(RECOMMEND_FROM)}; euler and midpoint need drag to be stable at all). The "
-        "walls are left out of the rule because no integrator changes their error: a wall is "
-        "found at the end of a substep, so every method is first order on `env_default` "
-        "(its table below).", "",
+        f"({', '.join(RECOMMEND_FROM)}; euler and midpoint need drag to be stable at all). "
+        "The rule includes the walls: their impacts are located in time, so the integrator "
+        "and the substeps decide their error as they decide the free flight's.", "",
         f"**Recommended: `integrator=\"{best.integrator}\"`, `substeps={best.substeps}`** "
         f"(h = {best.h:.3g} s): position error {_fmt(best.position_error)} m, energy error "
         f"{_fmt(best.energy_error)}, {best.evals} force evaluations, "
         f"{_fmt(best.seconds_per_sim_second * 1e3)} ms per simulated second.", "",
-        "Each candidate at its cheapest run meeting the target on `env_free`, and the same "
-        "integrator and substeps on `env_default` (with its 4 wall impacts):", "",
-        "| integrator | substeps | `env_free` error (m) | energy error | ms per simulated s | "
-        "`env_default` error (m) |", "|---|---:|---:|---:|---:|---:|"]
-    walls = {(r.integrator, r.substeps): r for r in runs_by_scene.get("env_default", [])}
-    free = {(r.integrator, r.substeps): r for r in runs}
+        "Each candidate at its cheapest run meeting the target on `env_default` (with its 4 "
+        "wall impacts), and the same integrator and substeps on `env_free`:", "",
+        "| integrator | substeps | `env_default` error (m) | energy error | ms per simulated s "
+        "| `env_free` error (m) |", "|---|---:|---:|---:|---:|---:|"]
+    free = {(r.integrator, r.substeps): r for r in runs_by_scene.get("env_free", [])}
     for name in RECOMMEND_FROM:
         r = cheapest([r for r in runs if r.integrator == name], RECOMMEND_TARGET)
         if r is None:
             lines.append(f"| {name} | none on the grid | | | | |")
             continue
-        w = walls.get((name, r.substeps))
-        werr = "-" if w is None else (_fmt(w.position_error) if w.ok else w.status)
+        f = free.get((name, r.substeps))
+        ferr = "-" if f is None else (_fmt(f.position_error) if f.ok else f.status)
         lines.append(f"| {name} | {r.substeps} | {_fmt(r.position_error)} | "
                      f"{_fmt(r.energy_error)} | {_fmt(r.seconds_per_sim_second * 1e3)} | "
-                     f"{werr} |")
+                     f"{ferr} |")
     # the envs' current default, for comparison
     from particle_gym.envs import EnvParams
 
     default = EnvParams()
     key = (default.integrator, default.substeps)
-    now, now_walls = free.get(key), walls.get(key)
+    now = {(r.integrator, r.substeps): r for r in runs}.get(key)
+    now_free = free.get(key)
     if now is not None and now.ok:
-        wall_error = _fmt(now_walls.position_error) if now_walls and now_walls.ok else "-"
-        lines += ["", f"For comparison, the envs' current default `integrator=\"{key[0]}\"`, "
-                  f"`substeps={key[1]}`: `env_free` error {_fmt(now.position_error)} m, "
+        free_error = _fmt(now_free.position_error) if now_free and now_free.ok else "-"
+        lines += ["", f"The envs' default is `integrator=\"{key[0]}\"`, `substeps={key[1]}`: "
+                  f"`env_default` error {_fmt(now.position_error)} m, "
                   f"{_fmt(now.seconds_per_sim_second * 1e3)} ms per simulated second; "
-                  f"`env_default` error {wall_error} m."]
+                  f"`env_free` error {free_error} m."]
     lines.append("")
     return lines
 
@@ -555,14 +554,17 @@ def notes(runs_by_scene) -> list[str]:
     else:
         implicit = ""
     lines += [
-        "* **Walls decide the envs' accuracy, not the integrator.** A wall is found at the end "
-        "of the substep in which it was crossed and the particle is put back on the plane, "
-        "an O(v h) position error per impact for every method (the impact speed itself is "
-        "taken at the wall, `kernels.collide_substep`). On `bounce` and `env_default` all "
-        "methods converge at first order, with scatter: which substep holds an impact shifts "
-        "with h. There the energy error at an action boundary also jumps by the impact's loss "
-        "(1 - k_r^2) m v_N^2 / 2 whenever the simulated impact falls on the other side of the "
-        "boundary than the reference's; read it there as a failure indicator only.",
+        "* **Walls keep the integrator's order.** An impact is located inside its substep: the "
+        "crossing time on the cubic Hermite interpolant of the depth, polished on the depth "
+        "of the system integrated to it with the same method, the response applied there "
+        "and the rest of the substep integrated (`physics/collisions.py`). A particle that "
+        "arrives slower than the rest speed (0.1 m/s) is held on the plane by removing the "
+        "inward normal part of its acceleration inside every derivative evaluation, the "
+        "reference's contact model. So `bounce`, `env_default` and `drag_floor` converge at "
+        "each method's order (the fitted orders above). The energy error at an action "
+        "boundary still jumps by an impact's loss (1 - k_r^2) m v_N^2 / 2 when a coarse run's "
+        "impact falls on the other side of the boundary than the reference's; read it on the "
+        "wall scenes as a failure indicator only.",
         "* **Velocity Verlet** evaluates velocity-dependent forces (spring damping, drag) at the "
         "Euler-predicted end velocity v + h a: order 2 with damping (the `damped_*` rows), where "
         "the half-step velocity v + h/2 a measured order 1. The price is a real-axis stability "
@@ -574,11 +576,10 @@ def notes(runs_by_scene) -> list[str]:
         "energy at first order in h and stiff modes vanish within a substep. It is the only "
         "method that runs `swing_stiff` at a few substeps, but its error there is large; "
         "it pays where the stiff modes are not the point and a large step is."
-        + implicit + " Walls are resolved after its solve, so a wall that stops one particle "
-        "compresses its stiff spring by v h per substep, storing (h omega)^2 times the impact's "
-        "kinetic energy: `substeps=\"auto\"` therefore keeps h omega_max <= 10 for it "
-        "(`physics/substeps.py`; on the env's stiff scene, ks = 1e5, 1 / 2 / 4 substeps per "
-        "action gave 36 / 2 / 0 diverged steps in 1e4 random ones).",
+        + implicit + " Its walls are inside the solve: a particle a wall holds keeps its "
+        "velocity change in the plane (Baraff & Witkin's constraint filtering), so its "
+        "neighbours feel the wall in the same step, and `substeps=\"auto\"` gives it 1 "
+        "substep at any stiffness (`physics/substeps.py`).",
         "* **Explicit Euler and midpoint** have no stable step on an undamped spring: on the "
         "undamped scenes auto refuses them and they fail or drift at small counts. With drag "
         "(the env scenes) they are stable at small enough steps, and midpoint is then on the "
@@ -633,9 +634,8 @@ def write_report(path: str, figdir: str, scenes, runs_by_scene, checks, floors, 
     for s in scenes:
         lines.append(f"| `{s.name}` | {s.title} | {s.duration:g} s | {floors[s.name][1]} | "
                      f"{floors[s.name][0]:.1e} |")
-    lines += ["", "The integrators resolve a wall at the end of the substep in which it was "
-              "crossed (`kernels.collide_substep`), so on `bounce` and `env_default` every method "
-              "converges to the event-located reference at first order at best.", ""]
+    lines += ["", "The integrators follow the same contact model: impacts located in time, "
+              "slow arrivals held on the plane (`particle_gym/physics/collisions.py`).", ""]
 
     # orders
     lines += ["## Fitted convergence orders", "",

@@ -63,11 +63,13 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from particle_gym.bench.scenes import Scene
+from particle_gym.physics.collisions import REST_SPEED as COLLISIONS_REST_SPEED
 from particle_gym.physics.jit import bind
 from particle_gym.physics.lanes import State, batch_accelerations
 
-# m/s: an arrival at most this fast ends in contact instead of a bounce (the model's rest speed)
-REST_SPEED = 0.1
+# m/s: an arrival at most this fast ends in contact instead of a bounce, by default (a model's
+# walls carry their own, which ``solve`` follows unless given another)
+REST_SPEED = COLLISIONS_REST_SPEED
 # m: a particle this close to a plane is on it (simultaneous arrivals, a start on a plane); also
 # the shift of the arrival event, so that a particle just put on a plane does not fire it again
 TOUCH = 1e-12
@@ -367,9 +369,12 @@ def _check(scene: Scene, rtol: float, rest_speed: float) -> None:
                 f"-{TOUCH:g} m), got particle {i} at depth {depth[i, w]:.3g} m behind wall {w}")
 
 
-def solve(scene: Scene, rtol: float = 1e-12, rest_speed: float = REST_SPEED) -> Reference:
+def solve(scene: Scene, rtol: float = 1e-12, rest_speed: float | None = None) -> Reference:
     """The reference trajectory of ``scene`` at rtol = atol = ``rtol``, following the contact
-    model of the module docstring with the rest speed ``rest_speed`` (m/s)."""
+    model of the module docstring with the rest speed ``rest_speed`` (m/s; by default that of
+    the scene's walls, the one the integrators follow)."""
+    if rest_speed is None:
+        rest_speed = scene.model.walls.rest_speed
     _check(scene, rtol, rest_speed)
     model = scene.model
     x = np.array(scene.x0, dtype=np.float64)

@@ -172,7 +172,7 @@ class EnvParams(Params):
 
     ctrl_dt: float = arg(0.05, "s", "simulated time per step (action)", low=0.0, high=10.0,
                          low_open=True)
-    substeps: int | str = arg(3, "-", "integrator substeps per step, or \"auto\" (the fewest "
+    substeps: int | str = arg(8, "-", "integrator substeps per step, or \"auto\" (the fewest "
                               "that keep the integrator stable)", check=_substeps,
                               type_name="int or str", range_text="[1, 100000] or \"auto\"")
     integrator: str = arg("rk4", "-", "the integration method", choices=tuple(INTEGRATORS))

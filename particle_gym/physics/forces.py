@@ -25,14 +25,16 @@ from typing import NamedTuple
 import numpy as np
 from numba import literally
 
+from particle_gym.physics.collisions import hold_on_walls
 from particle_gym.physics.jit import LANE_FLAGS, kernel
-from particle_gym.physics.model import Attractors, Drag, Gravity, Springs, Winds
+from particle_gym.physics.model import Attractors, Drag, Gravity, Springs, Walls, Winds
 
 
 class Dynamics(NamedTuple):
-    """What the derivative evaluation reads: the masses and the force bundles of a model
-    (:func:`dynamics`). Smaller than the whole model, so a call of :func:`accelerations` passes
-    fewer arrays (numba passes a bundle as all of its arrays' fields)."""
+    """What the derivative evaluation reads: the masses and the force bundles of a model, and
+    which particles the walls hold (:func:`dynamics`). Smaller than the whole model, so a call
+    of :func:`accelerations` passes fewer arrays (numba passes a bundle as all of its arrays'
+    fields)."""
 
     mass: np.ndarray  # (n,) kg
     inv_mass: np.ndarray  # (n,) 1/kg
@@ -41,19 +43,27 @@ class Dynamics(NamedTuple):
     springs: Springs
     attractors: Attractors
     winds: Winds
+    walls: Walls
+    held: np.ndarray  # (n_walls, n, W) 1.0 where wall w holds particle i (collisions.py)
+    holds: np.ndarray  # (1 + n_walls n,) int64: how many pairs are held in some lane, and which
 
     @classmethod
-    def of(cls, model) -> Dynamics:
-        """The dynamics of ``model`` (from Python; compiled code uses :func:`dynamics`)."""
+    def of(cls, model, held=None, holds=None) -> Dynamics:
+        """The dynamics of ``model`` (from Python; compiled code uses :func:`dynamics`); by
+        default of one system that no wall holds."""
+        if held is None:
+            held = np.zeros((model.num_walls, model.num_particles, 1))
+        if holds is None:
+            holds = np.zeros(1 + model.num_walls * model.num_particles, dtype=np.int64)
         return cls(model.particles.mass, model.particles.inv_mass, model.gravity, model.drag,
-                   model.springs, model.attractors, model.winds)
+                   model.springs, model.attractors, model.winds, model.walls, held, holds)
 
 
 @kernel(inline="always", **LANE_FLAGS)
-def dynamics(model):
-    """The :class:`Dynamics` of ``model``."""
+def dynamics(model, held, holds):
+    """The :class:`Dynamics` of ``model`` with the walls' holds ``held``, ``holds``."""
     return Dynamics(model.particles.mass, model.particles.inv_mass, model.gravity, model.drag,
-                    model.springs, model.attractors, model.winds)
+                    model.springs, model.attractors, model.winds, model.walls, held, holds)
 
 # Below this spring length (m) the spring direction is undefined and the spring adds no force.
 SPRING_MIN_LENGTH = 1e-12
@@ -157,7 +167,10 @@ def add_winds(winds, t, f, tmp, width, dim):
 @kernel(inline="always", **LANE_FLAGS)
 def accelerations(dyn, x, v, t, ctrl, f, a, tmp, width, dim):
     """Derivative evaluation for a block (the handout's derivEval): clear the force accumulators
-    ``f``, let every force object add its contribution at state (x, v, t), gather ``a = f/m``.
+    ``f``, let every force object add its contribution at state (x, v, t), gather ``a = f/m``;
+    then the walls take the inward normal part of ``a`` off the particles they hold
+    (``dyn.held``, ``collisions.hold_on_walls``), so ``a`` is the constrained acceleration while
+    ``f`` stays the applied force.
 
     The control force ``ctrl`` (N, held constant over a step) is the first contribution; the
     model's force bundles follow (a kind the model does not have has zero rows). Outputs ``f``
@@ -188,6 +201,9 @@ def accelerations(dyn, x, v, t, ctrl, f, a, tmp, width, dim):
         for k in range(dim):
             for lane in range(width):
                 a[i, k, lane] = f[i, k, lane] * inv_mass[i]
+    # 4. the walls' contact force on the particles they hold (none for a free system)
+    if dyn.holds[0] != 0:
+        hold_on_walls(dyn.walls, dyn.held, dyn.holds, a, tmp, width, dim)
 
 
 # --- energy (per system: x, v (n, d)) -------------------------------------------------------

@@ -243,12 +243,86 @@ def solve_banded_cholesky(work, n, d):
         z[i] = s / bnd[0, i]
 
 
+@kernel(inline="always", **LANE_FLAGS)
+def project_rows(blocks, i, normal, w, d):
+    """blocks[:, i, :] <- (I - N N^T) blocks[:, i, :], N = normal[w] (the d x d block i of
+    ``blocks``, entry [r, c] at [r, i, c])."""
+    for c in range(d):
+        s = 0.0
+        for r in range(d):
+            s += normal[w, r] * blocks[r, i, c]
+        for r in range(d):
+            blocks[r, i, c] -= normal[w, r] * s
+
+
+@kernel(inline="always", **LANE_FLAGS)
+def project_columns(blocks, i, normal, w, d):
+    """blocks[:, i, :] <- blocks[:, i, :] (I - N N^T), N = normal[w]."""
+    for r in range(d):
+        s = 0.0
+        for c in range(d):
+            s += blocks[r, i, c] * normal[w, c]
+        for c in range(d):
+            blocks[r, i, c] -= s * normal[w, c]
+
+
+@kernel(**LANE_FLAGS)
+def constrain_to_walls(dyn, v0, free_dv, work, n, d):
+    """Baraff & Witkin's constraints by filtering (their section 5), for a chain's matrix: each
+    particle i a wall w holds (``dyn.held``) that the unconstrained solve ``free_dv`` (n, d)
+    would move into it, (v0_i + free_dv_i) . N < 0 (v0 (n, d) m/s), has its velocity change
+    dv_i kept in the wall's plane by solving
+    (S A S + (I - S)) dv = S rhs, S_i = I - N N^T (a product over its walls, which are
+    orthogonal in a corner) and S_j = I for the others: the row and column of block i are
+    projected and N N^T is added to its diagonal block. The matrix stays symmetric positive
+    definite and block-tridiagonal, and the particle's neighbours feel the wall in the same
+    solve."""
+    normal = dyn.walls.normal
+    for w in range(normal.shape[0]):
+        for i in range(n):
+            if dyn.held[w, i, 0] == 0.0:
+                continue
+            inward = 0.0
+            for k in range(d):
+                inward += (v0[i, k] + free_dv[i, k]) * normal[w, k]
+            if not inward < 0.0:
+                continue  # the forces pull it off the wall: free in this step
+            project_rows(work.diag, i, normal, w, d)
+            project_columns(work.diag, i, normal, w, d)
+            if i + 1 < n:
+                project_rows(work.off, i, normal, w, d)  # block (i, i + 1)
+            if i > 0:
+                project_columns(work.off, i - 1, normal, w, d)  # block (i - 1, i)
+            for r in range(d):
+                for c in range(d):
+                    work.diag[r, i, c] += normal[w, r] * normal[w, c]
+            s = 0.0
+            for k in range(d):
+                s += normal[w, k] * work.rhs[i, k]
+            for k in range(d):
+                work.rhs[i, k] -= normal[w, k] * s
+
+
 @kernel(**LANE_FLAGS)
 def implicit_euler(dyn, lanes, h, scratch, width, dim):
-    """One linearised backward-Euler substep of one system (``width`` = 1), in place."""
+    """One linearised backward-Euler substep of one system (``width`` = 1), in place.
+
+    With walls holding particles, a chain's step is solved twice: once free, and once with the
+    held particles that the free solution moves into their walls kept on the planes
+    (:func:`constrain_to_walls`; the others are pulled off and leave). Any other spring graph's
+    solve is not filtered, and its held particles are stopped on the wall after the solve
+    (``collisions.settle_contacts``)."""
     n = lanes.x.shape[0]
     work = scratch.implicit
     assemble(dyn, lanes, h, scratch, dim)
+    if work.bandwidth <= 1 and dyn.holds[0] != 0:
+        solve_block_tridiagonal(work, n, dim)
+        free_dv = scratch.xt.reshape((n, dim))  # (the explicit methods' stage state; free here)
+        for i in range(n):
+            for k in range(dim):
+                free_dv[i, k] = work.rhs[i, k]
+        assemble(dyn, lanes, h, scratch, dim)
+        constrain_to_walls(dyn, lanes.v.reshape((n, dim)), free_dv, work, n, dim)
     if work.bandwidth <= 1:
         solve_block_tridiagonal(work, n, dim)
     else:

@@ -28,7 +28,16 @@ import numpy as np
 from numba import errors, literally, types
 from numba.extending import overload
 
-from particle_gym.physics.collisions import collide
+from particle_gym.physics.collisions import (
+    MAX_EVENTS_PER_SUBSTEP,
+    MAX_RELOCATIONS,
+    POLISH_ITERATIONS,
+    POLISH_TOLERANCE,
+    TOUCH,
+    earliest_crossing,
+    nearest_wall_depths,
+    settle_contacts,
+)
 from particle_gym.physics.forces import accelerations, dynamics, energy
 from particle_gym.physics.implicit import ImplicitScratch, new_implicit_scratch, spring_bandwidth
 from particle_gym.physics.integrators import INTEGRATORS
@@ -65,8 +74,9 @@ class Stepping(NamedTuple):
 
 class Lanes(NamedTuple):
     """One block of W systems, lane-last: x, v, ctrl (n, d, W); t (W,) s, advanced by the
-    step; contacts, impacts (W,), the wall contacts of the call and those of them that were
-    impacts (``collisions.collide``) added."""
+    step; contacts, impacts, fixes (W,) int64, to which the call adds its wall contacts, those
+    of them that were impacts, and the particles the last line of defence moved back from
+    behind a wall (``collisions.settle_contacts``)."""
 
     x: np.ndarray
     v: np.ndarray
@@ -74,12 +84,15 @@ class Lanes(NamedTuple):
     t: np.ndarray
     contacts: np.ndarray
     impacts: np.ndarray
+    fixes: np.ndarray
 
 
 class Scratch(NamedTuple):
-    """A block's integrator workspace: f, a, x0, v0, xt, vt, acc_x, acc_v, v_start
+    """A block's integrator workspace: f, a, x0, v0, xt, vt, acc_x, acc_v, v_start, x_start
     (n, d, W) (forces, accelerations, stage and start states, RK4's sums, the substep's starting
-    velocity); t_stage (W,) stage time; tmp (3, W) for the force and wall loops; implicit, an
+    state); t_stage (W,) stage time; tmp (3, W) for the force and wall loops; held
+    (n_walls, n, W) and holds (1 + n_walls n,) int64, the pairs the walls hold
+    (``collisions.settle_contacts``); implicit, an
     :class:`~particle_gym.physics.implicit.ImplicitScratch` of one system (of zero size for the
     other integrators)."""
 
@@ -92,19 +105,42 @@ class Scratch(NamedTuple):
     acc_x: np.ndarray
     acc_v: np.ndarray
     v_start: np.ndarray
+    x_start: np.ndarray
     t_stage: np.ndarray
     tmp: np.ndarray
+    held: np.ndarray
+    holds: np.ndarray
     implicit: ImplicitScratch
 
 
-class Work(NamedTuple):
-    """Workspace of a batch, allocated once (:func:`new_work`): a :class:`Lanes` and a
-    :class:`Scratch` per block, each array with a leading block axis. A call steps the blocks
-    of its workspace: block b of ``work`` is block ``first_block + b`` of the batch
-    (:meth:`split` cuts the workspace into parts for threads)."""
+class Events(NamedTuple):
+    """A block's workspace for stepping one of its systems again through located impacts
+    (:func:`locate_impacts`): a :class:`Lanes` and a :class:`Scratch` of one lane (its
+    ``implicit`` of zero size here: the block's own is used), and the restart state start_x,
+    start_v (n, d, 1)."""
 
     lanes: Lanes
     scratch: Scratch
+    start_x: np.ndarray
+    start_v: np.ndarray
+
+
+def _sliced(bundle, index):
+    """The named tuple ``bundle`` with every array (nested bundles too) indexed by ``index``;
+    other fields (an implicit scratch's bandwidth) kept."""
+    return type(bundle)(*[_sliced(a, index) if isinstance(a, tuple)
+                          else a[index] if isinstance(a, np.ndarray) else a for a in bundle])
+
+
+class Work(NamedTuple):
+    """Workspace of a batch, allocated once (:func:`new_work`): a :class:`Lanes`, a
+    :class:`Scratch` and an :class:`Events` per block, each array with a leading block axis. A
+    call steps the blocks of its workspace: block b of ``work`` is block ``first_block + b`` of
+    the batch (:meth:`split` cuts the workspace into parts for threads)."""
+
+    lanes: Lanes
+    scratch: Scratch
+    events: Events
     first_block: int
 
     @property
@@ -113,22 +149,15 @@ class Work(NamedTuple):
 
     def block_scratch(self, b: int) -> Scratch:
         """The :class:`Scratch` of block ``b`` (views), for inspection from Python."""
-        implicit = self.scratch.implicit
-        implicit = ImplicitScratch(*[a[b] for a in implicit[:-1]], implicit.bandwidth)
-        return Scratch(*[a[b] for a in self.scratch[:-1]], implicit)
+        return _sliced(self.scratch, b)
 
     def split(self, parts: int) -> list[Work]:
         """The workspace cut into up to ``parts`` contiguous runs of blocks (views)."""
         n = self.num_blocks
         edges = sorted({round(n * k / parts) for k in range(parts + 1)})
-        out = []
-        for lo, hi in zip(edges[:-1], edges[1:], strict=False):
-            implicit = self.scratch.implicit
-            implicit = ImplicitScratch(*[a[lo:hi] for a in implicit[:-1]], implicit.bandwidth)
-            out.append(Work(Lanes(*[a[lo:hi] for a in self.lanes]),
-                            Scratch(*[a[lo:hi] for a in self.scratch[:-1]], implicit),
-                            self.first_block + lo))
-        return out
+        return [Work(_sliced(self.lanes, slice(lo, hi)), _sliced(self.scratch, slice(lo, hi)),
+                     _sliced(self.events, slice(lo, hi)), self.first_block + lo)
+                for lo, hi in zip(edges[:-1], edges[1:], strict=False)]
 
 
 def lane_width(num_envs: int, integrator: str) -> int:
@@ -149,48 +178,84 @@ def aligned_zeros(shape: tuple[int, ...]) -> np.ndarray:
     return buffer[start:start + size].reshape(shape)
 
 
-def new_work(num_envs: int, num_particles: int, dim: int, integrator: str,
-             spring_ij: np.ndarray) -> tuple[Work, int]:
-    """(workspace, W) for stepping ``num_envs`` systems of ``num_particles`` with
-    ``integrator``; ``spring_ij`` (n_springs, 2) decides implicit Euler's matrix structure."""
-    width = lane_width(num_envs, integrator)
-    blocks = -(-num_envs // width)
+def _new_lanes_and_scratch(blocks: int, num_particles: int, dim: int, width: int,
+                           num_walls: int, implicit: ImplicitScratch) -> tuple[Lanes, Scratch]:
     block = (blocks, num_particles, dim, width)
     lanes = Lanes(aligned_zeros(block), aligned_zeros(block), aligned_zeros(block),
                   aligned_zeros((blocks, width)),
-                  np.zeros((blocks, width), dtype=np.int64),
-                  np.zeros((blocks, width), dtype=np.int64))
+                  *[np.zeros((blocks, width), dtype=np.int64) for _ in range(3)])
+    scratch = Scratch(*[aligned_zeros(block) for _ in range(10)], aligned_zeros((blocks, width)),
+                      aligned_zeros((blocks, 3, width)),
+                      aligned_zeros((blocks, num_walls, num_particles, width)),
+                      np.zeros((blocks, 1 + num_walls * num_particles), dtype=np.int64),
+                      implicit)
+    return lanes, scratch
+
+
+def new_work(num_envs: int, num_particles: int, dim: int, integrator: str,
+             spring_ij: np.ndarray, num_walls: int = 0) -> tuple[Work, int]:
+    """(workspace, W) for stepping ``num_envs`` systems of ``num_particles`` with
+    ``integrator`` between ``num_walls`` walls; ``spring_ij`` (n_springs, 2) decides implicit
+    Euler's matrix structure."""
+    width = lane_width(num_envs, integrator)
+    blocks = -(-num_envs // width)
     if integrator == "implicit_euler":
         implicit = new_implicit_scratch(blocks, num_particles, dim, spring_bandwidth(spring_ij))
     else:  # of zero size: the same type for every integrator
         implicit = new_implicit_scratch(blocks, 0, dim, 0)
-    scratch = Scratch(*[aligned_zeros(block) for _ in range(9)], aligned_zeros((blocks, width)),
-                      aligned_zeros((blocks, 3, width)), implicit)
-    return Work(lanes, scratch, 0), width
+    lanes, scratch = _new_lanes_and_scratch(blocks, num_particles, dim, width, num_walls,
+                                            implicit)
+    one_lanes, one_scratch = _new_lanes_and_scratch(blocks, num_particles, dim, 1, num_walls,
+                                                    new_implicit_scratch(blocks, 0, dim, 0))
+    start = (blocks, num_particles, dim, 1)
+    events = Events(one_lanes, one_scratch, aligned_zeros(start), aligned_zeros(start))
+    return Work(lanes, scratch, events, 0), width
 
 
-@kernel(**LANE_FLAGS)
-def block_scratch(scratch, b):
-    """The :class:`Scratch` of block ``b``."""
+@kernel(inline="always", **LANE_FLAGS)
+def block_lanes(lanes, b):
+    """The :class:`Lanes` of block ``b``."""
+    s = lanes
+    return Lanes(s.x[b], s.v[b], s.ctrl[b], s.t[b], s.contacts[b], s.impacts[b], s.fixes[b])
+
+
+@kernel(inline="always", **LANE_FLAGS)
+def block_scratch(scratch, b, implicit):
+    """The :class:`Scratch` of block ``b``, with the implicit-solve workspace ``implicit``."""
     s = scratch
     return Scratch(s.f[b], s.a[b], s.x0[b], s.v0[b], s.xt[b], s.vt[b], s.acc_x[b],
-                   s.acc_v[b], s.v_start[b], s.t_stage[b], s.tmp[b],
-                   ImplicitScratch(s.implicit.rhs[b], s.implicit.g[b], s.implicit.diag[b],
-                                   s.implicit.off[b], s.implicit.band[b], s.implicit.bandwidth))
+                   s.acc_v[b], s.v_start[b], s.x_start[b], s.t_stage[b], s.tmp[b], s.held[b],
+                   s.holds[b], implicit)
 
 
-def run_substeps(model, lanes, stepping, scratch, method, width, dim):
+@kernel(inline="always", **LANE_FLAGS)
+def block_implicit(implicit, b):
+    """The :class:`~particle_gym.physics.implicit.ImplicitScratch` of block ``b``."""
+    s = implicit
+    return ImplicitScratch(s.rhs[b], s.g[b], s.diag[b], s.off[b], s.band[b], s.bandwidth)
+
+
+def run_substeps(model, lanes, stepping, scratch, events, method, width, dim):
     """``stepping.num_substeps`` substeps of ``stepping.h`` with integrator ``method`` on the
-    block ``lanes`` (each array (n, d, W), lane-last), colliding with the walls after each;
-    advances ``lanes.t`` and counts wall contacts and impacts into ``lanes.contacts``,
-    ``lanes.impacts`` (W,). ``method`` (an integrator's code), ``width`` = W and ``dim`` = d
-    are compile-time constants. Compiled code only.
+    block ``lanes`` (each array (n, d, W), lane-last), with the walls' contact model after each
+    (``collisions.py``: the lanes whose systems crossed a wall are stepped again through their
+    located impacts, :func:`locate_impacts`, with the block's ``events`` workspace); advances
+    ``lanes.t`` and counts wall contacts, impacts and fixes into ``lanes``. ``method`` (an
+    integrator's code), ``width`` = W and ``dim`` = d are compile-time constants. Compiled code
+    only.
 
     A compiled function of its own, called once per block: the integrator, the derivative
     evaluation and the forces are inlined into this small body. Inlined into the larger
     ``advance_block`` they took numba several times as long to compile.
     """
     raise TypeError("run_substeps is called from compiled code only")
+
+
+def integrate(dyn, lanes, h, scratch, method, width, dim):
+    """One substep of ``h`` with integrator ``method`` (its ``begin`` first) on the block
+    ``lanes``, without the walls: how :func:`locate_impacts` steps a system to an impact and on.
+    ``method``, ``width`` and ``dim`` are compile-time constants. Compiled code only."""
+    raise TypeError("integrate is called from compiled code only")
 
 
 def _substep_loop(info):
@@ -201,35 +266,221 @@ def _substep_loop(info):
     had numba compile the integrator twice, once to type the dispatch and once inlined.)"""
     begin, substep = info.begin, info.substep
 
-    def loop(model, lanes, stepping, scratch, method, width, dim):
+    def loop(model, lanes, stepping, scratch, events, method, width, dim):
         h = stepping.h
         t = lanes.t
-        size = lanes.v.size
-        vf, v_start = lanes.v.reshape(size), scratch.v_start.reshape(size)
-        dyn = dynamics(model)
+        walls = model.walls
+        has_walls = walls.normal.shape[0] > 0
+        holds = scratch.holds
+        nearest = scratch.tmp[2]
+        dyn = dynamics(model, scratch.held, holds)
+        if has_walls:  # the holds of the call's starting state (nothing is counted)
+            settle_contacts(walls, lanes.x, lanes.v, scratch.held, holds, lanes.contacts,
+                            lanes.impacts, lanes.fixes, False, scratch.tmp, width, dim)
         begin(dyn, lanes, scratch, width, dim)
         for _ in range(stepping.num_substeps):
-            for j in range(size):
-                v_start[j] = vf[j]
+            if has_walls:
+                save_start(lanes.x, lanes.v, scratch.x_start, scratch.v_start, width, dim)
             substep(dyn, lanes, h, scratch, width, dim)
+            if has_walls:
+                smallest = nearest_wall_depths(walls, lanes.x, nearest, scratch.tmp, width, dim)
+                if smallest < -TOUCH:  # these lanes crossed a wall: step them again, located
+                    for lane in range(width):
+                        if nearest[lane] < -TOUCH:
+                            locate_impacts(model, lanes, scratch, events, lane, h, method, dim)
+                if smallest <= TOUCH or holds[0] != 0:  # (else nothing is on a wall)
+                    settle_contacts(walls, lanes.x, lanes.v, scratch.held, holds, lanes.contacts,
+                                    lanes.impacts, lanes.fixes, True, scratch.tmp, width, dim)
             for lane in range(width):
                 t[lane] += h
-            collide(model.walls, lanes.x, lanes.v, scratch.v_start, h, lanes.contacts,
-                    lanes.impacts, scratch.tmp, width, dim)
 
     return loop
 
 
+@kernel(**LANE_FLAGS)
+def save_start(x, v, x_start, v_start, width, dim):
+    """x_start, v_start <- x, v (each (n, d, W)): the substep's starting state, for
+    :func:`locate_impacts`."""
+    width = literally(width)
+    dim = literally(dim)
+    for i in range(x.shape[0]):
+        for k in range(dim):
+            for lane in range(width):
+                x_start[i, k, lane] = x[i, k, lane]
+                v_start[i, k, lane] = v[i, k, lane]
+
+
+def _one_substep(info):
+    """:func:`integrate` for the integrator of ``info``."""
+    begin, substep = info.begin, info.substep
+
+    def one(dyn, lanes, h, scratch, method, width, dim):
+        begin(dyn, lanes, scratch, width, dim)
+        substep(dyn, lanes, h, scratch, width, dim)
+
+    return one
+
+
 _SUBSTEP_LOOPS = [_substep_loop(info) for info in INTEGRATORS.values()]
+_ONE_SUBSTEPS = [_one_substep(info) for info in INTEGRATORS.values()]
+
+
+def _literal_constants(name, constants):
+    if not all(isinstance(c, types.IntegerLiteral) for c in constants):
+        raise errors.TypingError(f"{name}: method, width and dim must be compile-time "
+                                 f"constants (numba.literally), got {constants}")
 
 
 @overload(run_substeps, jit_options=LANE_FLAGS, prefer_literal=True)
-def _run_substeps(model, lanes, stepping, scratch, method, width, dim):
-    constants = (method, width, dim)
-    if not all(isinstance(c, types.IntegerLiteral) for c in constants):
-        raise errors.TypingError("run_substeps: method, width and dim must be compile-time "
-                                 f"constants (numba.literally), got {constants}")
+def _run_substeps(model, lanes, stepping, scratch, events, method, width, dim):
+    _literal_constants("run_substeps", (method, width, dim))
     return _SUBSTEP_LOOPS[method.literal_value]
+
+
+@overload(integrate, jit_options=LANE_FLAGS, prefer_literal=True)
+def _integrate(dyn, lanes, h, scratch, method, width, dim):
+    _literal_constants("integrate", (method, width, dim))
+    return _ONE_SUBSTEPS[method.literal_value]
+
+
+@kernel(inline="always", **LANE_FLAGS)
+def restart(x, v, x_from, v_from):
+    """x, v <- x_from, v_from (each (n, d, 1))."""
+    for i in range(x.shape[0]):
+        for k in range(x.shape[1]):
+            x[i, k, 0] = x_from[i, k, 0]
+            v[i, k, 0] = v_from[i, k, 0]
+
+
+@kernel(**LANE_FLAGS)
+def polish_crossing(dyn, one, scratch, x0, v0, t0, i, w, s, span, method, dim):
+    """(s, d, v_n): the time s in [0, span] (s) at which particle i meets wall w when the system
+    ``one`` (a :class:`Lanes` of one lane) is stepped from the restart state x0, v0 (n, d, 1)
+    at time t0 by s, refined from the estimate ``s`` on the stepped depth d(s): one Newton step
+    s <- s - d / v_n, then secant steps, POLISH_ITERATIONS integrations at most, until
+    |d| <= POLISH_TOLERANCE. Leaves the system stepped by the returned s in ``one``, with its
+    particle i's depth d (m) and normal velocity v_n (m/s) there."""
+    method = literally(method)
+    dim = literally(dim)
+    walls = dyn.walls
+    x, v = one.x, one.v
+    t = one.t
+    s_before = 0.0
+    depth_before = 0.0
+    depth = 0.0
+    vn = 0.0
+    for polish in range(POLISH_ITERATIONS):
+        restart(x, v, x0, v0)
+        t[0] = t0
+        integrate(dyn, one, s, scratch, method, 1, dim)
+        depth = 0.0
+        vn = 0.0
+        for k in range(dim):
+            depth += (x[i, k, 0] - walls.point[w, k]) * walls.normal[w, k]
+            vn += v[i, k, 0] * walls.normal[w, k]
+        if abs(depth) <= POLISH_TOLERANCE or polish == POLISH_ITERATIONS - 1:
+            break  # the system is at s
+        # Newton with d' = v_n first, then secant steps on the stepped depth (its slope in s is
+        # the stepped solution's, off v_n by the method's error, e.g. on stiff springs)
+        slope = vn if polish == 0 else (depth - depth_before) / (s - s_before)
+        if not slope < 0.0:
+            break
+        s_before, depth_before = s, depth
+        s = min(max(s - depth / slope, 0.0), span)
+        if s == s_before:
+            break
+    return s, depth, vn
+
+
+@kernel(**LANE_FLAGS)
+def locate_impacts(model, lanes, scratch, events, lane, h, method, dim):
+    """Step system ``lane`` of the block ``lanes`` through the substep of ``h`` seconds it has
+    just taken again, from the substep's start (``scratch.x_start``, ``scratch.v_start``,
+    ``lanes.t``), stopping at each wall impact (``collisions.py``):
+
+    1. step the system by the rest of the substep (the block's integrator, one lane, in
+       ``events``; the first time, the block's own step of the lane is taken); if no particle
+       ends more than TOUCH behind a wall, that is the result;
+    2. else take the earliest crossing: its time s on the cubic Hermite interpolant of the
+       depth, polished on the depth of the system stepped from the restart state by s
+       (:func:`polish_crossing`); if another particle is then behind a wall, it crossed first:
+       locate that one instead (MAX_RELOCATIONS times at most);
+    3. at the state stepped to s, apply the arrival rules (``collisions.settle_contacts``: the
+       impact's response, the particle exactly on the plane, and any other arrival at that
+       moment) and restart from there with the walls' new holds.
+
+    After MAX_EVENTS_PER_SUBSTEP impacts the rest is stepped through and left to the last line
+    of defence. The system's x, v (and the method's last accelerations, which Verlet carries to
+    the next substep) are written back into the lane; impacts are counted into ``lanes``.
+    ``method`` and ``dim`` are compile-time constants. A system stepped alone here gives the
+    same numbers in a block of any width.
+    """
+    method = literally(method)
+    dim = literally(dim)
+    walls = model.walls
+    n = lanes.x.shape[0]
+    one = events.lanes
+    x, v, t = one.x, one.v, one.t
+    one_scratch = events.scratch
+    held, holds = one_scratch.held, one_scratch.holds
+    dyn = dynamics(model, held, holds)
+    x0, v0 = events.start_x, events.start_v
+    ctrl = one.ctrl
+    for i in range(n):
+        for k in range(dim):
+            x0[i, k, 0] = scratch.x_start[i, k, lane]
+            v0[i, k, 0] = scratch.v_start[i, k, lane]
+            ctrl[i, k, 0] = lanes.ctrl[i, k, lane]
+    impacts = lanes.impacts[lane:lane + 1]
+    contacts = lanes.contacts[lane:lane + 1]
+    fixes = lanes.fixes[lane:lane + 1]
+    elapsed = 0.0
+    a = one_scratch.a
+    for event in range(MAX_EVENTS_PER_SUBSTEP + 1):
+        remaining = h - elapsed
+        settle_contacts(walls, x0, v0, held, holds, contacts, impacts, fixes, False,
+                        one_scratch.tmp, 1, dim)
+        if event == 0:  # the block's own step of the whole substep: no need to repeat it
+            for i in range(n):
+                for k in range(dim):
+                    x[i, k, 0] = lanes.x[i, k, lane]
+                    v[i, k, 0] = lanes.v[i, k, lane]
+                    a[i, k, 0] = scratch.a[i, k, lane]
+        else:
+            restart(x, v, x0, v0)
+            t[0] = lanes.t[lane] + elapsed
+            integrate(dyn, one, remaining, one_scratch, method, 1, dim)
+        if event == MAX_EVENTS_PER_SUBSTEP:
+            break  # the cap: the last line of defence takes over
+        s, pi, pw = earliest_crossing(walls, x0, v0, x, v, remaining, dim)
+        if pi < 0:
+            break
+        for _ in range(MAX_RELOCATIONS):
+            s, depth, vn = polish_crossing(dyn, one, one_scratch, x0, v0, lanes.t[lane] + elapsed,
+                                           pi, pw, s, remaining, method, dim)
+            # a pair already behind its wall at s crossed first (the interpolants' estimates
+            # can misorder crossings close in time): locate that one instead
+            s_first, qi, qw = earliest_crossing(walls, x0, v0, x, v, s, dim)
+            if qi < 0:
+                break
+            s, pi, pw = s_first, qi, qw
+        # the particle exactly on the plane, where the response applies
+        for k in range(dim):
+            x[pi, k, 0] -= depth * walls.normal[pw, k]
+        if vn >= 0.0:
+            # it meets the wall without heading into it (a grazing touch, or a particle on the
+            # plane the forces push back in during the step): it stops there and is held
+            for k in range(dim):
+                v[pi, k, 0] -= vn * walls.normal[pw, k]
+        settle_contacts(walls, x, v, held, holds, contacts, impacts, fixes, False,
+                        one_scratch.tmp, 1, dim)
+        restart(x0, v0, x, v)
+        elapsed += s
+    for i in range(n):
+        for k in range(dim):
+            lanes.x[i, k, lane] = x[i, k, 0]
+            lanes.v[i, k, lane] = v[i, k, 0]
+            scratch.a[i, k, lane] = a[i, k, 0]
 
 
 @kernel(**LANE_FLAGS)
@@ -254,11 +505,17 @@ def advance_block(model, state, stepping, work, block, method, width, dim):
     count = min(width, num_envs - first)
     blk = work.lanes
     t, contacts, impacts = blk.t[block], blk.contacts[block], blk.impacts[block]
+    fixes = blk.fixes[block]
     for lane in range(width):
         t[lane] = state.t[min(first + lane, num_envs - 1)]
         contacts[lane] = 0
         impacts[lane] = 0
-    scratch = block_scratch(work.scratch, block)
+        fixes[lane] = 0
+    scratch = block_scratch(work.scratch, block, block_implicit(work.scratch.implicit, block))
+    # one system stepped alone through its impacts uses the block's implicit-solve workspace
+    events = Events(block_lanes(work.events.lanes, block),
+                    block_scratch(work.events.scratch, block, scratch.implicit),
+                    work.events.start_x[block], work.events.start_v[block])
     if width == 1:  # one system steps in place
         bx = x[first].reshape((n, dim, 1))
         bv = v[first].reshape((n, dim, 1))
@@ -272,8 +529,8 @@ def advance_block(model, state, stepping, work, block, method, width, dim):
                     bx[i, k, lane] = x[e, i, k]
                     bv[i, k, lane] = v[e, i, k]
                     bc[i, k, lane] = ctrl[e, i, k]
-    run_substeps(model, Lanes(bx, bv, bc, t, contacts, impacts), stepping, scratch, method,
-                 width, dim)
+    run_substeps(model, Lanes(bx, bv, bc, t, contacts, impacts, fixes), stepping, scratch,
+                 events, method, width, dim)
     if width > 1:
         for lane in range(count):
             for i in range(n):
@@ -300,12 +557,14 @@ def finite_and_slower_than(x, v, speed_limit):
 
 
 class Report(NamedTuple):
-    """What :func:`advance_batch` reports per system: ``contacts``, ``impacts`` (num_envs,)
-    int64, the wall contacts of the call and those of them that were impacts; ``healthy``
-    (num_envs,) bool, whether the state is finite with every speed <= ``speed_limit`` (m/s)."""
+    """What :func:`advance_batch` reports per system: ``contacts``, ``impacts``, ``fixes``
+    (num_envs,) int64, the wall contacts of the call, those of them that were impacts, and the
+    particles the last line of defence moved back from behind a wall; ``healthy`` (num_envs,)
+    bool, whether the state is finite with every speed <= ``speed_limit`` (m/s)."""
 
     contacts: np.ndarray
     impacts: np.ndarray
+    fixes: np.ndarray
     healthy: np.ndarray
     speed_limit: float
 
@@ -325,6 +584,7 @@ def advance_batch(model, state, stepping, work, report, method, width, dim):
             state.t[e] = work.lanes.t[block, lane]
             report.contacts[e] = work.lanes.contacts[block, lane]
             report.impacts[e] = work.lanes.impacts[block, lane]
+            report.fixes[e] = work.lanes.fixes[block, lane]
             report.healthy[e] = finite_and_slower_than(state.x[e], state.v[e],
                                                        report.speed_limit)
 
@@ -345,7 +605,8 @@ def batch_accelerations(model, state, f, a, dim):
     n = state.x.shape[1]
     tmp = np.zeros((3, 1))
     t = np.zeros(1)
-    dyn = dynamics(model)
+    # the unconstrained accelerations: no wall holds a particle
+    dyn = dynamics(model, np.zeros((model.walls.normal.shape[0], n, 1)), np.zeros(1, np.int64))
     for e in range(state.x.shape[0]):
         t[0] = state.t[e]
         system_accelerations(dyn, state.x[e].reshape((n, dim, 1)),

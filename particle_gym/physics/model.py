@@ -22,6 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from particle_gym.physics.collisions import REST_SPEED
 from particle_gym.physics.validation import (
     check_finite_array,
     check_int,
@@ -122,13 +123,14 @@ class Walls(NamedTuple):
         point: (n_walls, d) m, a point P on each plane.
         normal: (n_walls, d), unit normal N pointing into the allowed half-space.
         restitution: (n_walls,) k_r in [0, 1].
-        contact_epsilon: m, detection distance of the handout's ``(X - P) . N < eps`` test.
+        rest_speed: m/s, the arrival speed at or below which a particle stops on a wall and
+            stays there (resting contact) instead of bouncing (``physics/collisions.py``).
     """
 
     point: np.ndarray
     normal: np.ndarray
     restitution: np.ndarray
-    contact_epsilon: float
+    rest_speed: float
 
 
 class Model(NamedTuple):
@@ -170,7 +172,7 @@ class Model(NamedTuple):
         """The same model with no walls."""
         d = self.dim
         return self._replace(walls=_bundle(Walls, np.zeros((0, d)), np.zeros((0, d)),
-                                           np.zeros(0), self.walls.contact_epsilon))
+                                           np.zeros(0), self.walls.rest_speed))
 
 
 def _rebuild_model(bundles) -> Model:
@@ -194,7 +196,7 @@ _FLAT_NAMES = {
     "wind_angular_frequency": ("winds", "angular_frequency"), "wind_phase": ("winds", "phase"),
     "wall_point": ("walls", "point"), "wall_normal": ("walls", "normal"),
     "wall_restitution": ("walls", "restitution"),
-    "contact_epsilon": ("walls", "contact_epsilon"),
+    "wall_rest_speed": ("walls", "rest_speed"),
 }
 
 
@@ -240,7 +242,7 @@ class ModelBuilder:
         self._attractors: list[tuple[np.ndarray, float, float]] = []
         self._winds: list[tuple[np.ndarray, np.ndarray, float, float]] = []
         self._walls: list[tuple[np.ndarray, np.ndarray, float]] = []
-        self.contact_epsilon = 0.0
+        self.rest_speed = REST_SPEED
 
     def _vector(self, name, value) -> np.ndarray:
         return check_finite_array(name, value, shape=(self.dim,))
@@ -334,9 +336,10 @@ class ModelBuilder:
             self.add_wall(lo, e, restitution)
             self.add_wall(hi, -e, restitution)
 
-    def set_contact_epsilon(self, epsilon: float) -> None:
-        """Detection distance eps (m) of the handout's ``(X - P) . N < eps`` test."""
-        self.contact_epsilon = check_nonnegative("contact_epsilon", epsilon)
+    def set_rest_speed(self, speed: float) -> None:
+        """The walls' rest speed (m/s, >= 0; default REST_SPEED): an arrival at most this fast
+        ends in resting contact instead of a bounce."""
+        self.rest_speed = check_nonnegative("rest_speed", speed)
 
     def finalize(self) -> Model:
         """Freeze what was added into an immutable :class:`Model`."""
@@ -366,7 +369,7 @@ class ModelBuilder:
                           column(self._winds, 3)),
             walls=_bundle(Walls, rows([w[0] for w in self._walls], d),
                           rows([w[1] for w in self._walls], d), column(self._walls, 2),
-                          float(self.contact_epsilon)),
+                          float(self.rest_speed)),
         )
 
 

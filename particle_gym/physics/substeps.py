@@ -46,13 +46,11 @@ Stability on the scalar test equation (the amplification matrices are in ``ampli
   Without drag there is no stable step.
 * implicit_euler: (I - h J)^-1 has spectral radius < 1 for every h > 0 and every damped or
   undamped mode (A- and L-stable). It damps numerically: an undamped mode keeps
-  1 / sqrt(1 + (h omega)^2) of its amplitude per substep (see docs/accuracy.md). Walls, though,
-  are resolved after the solve: a particle stopped by a wall while its neighbours move on
-  compresses their spring by v h within one substep, storing (h omega)^2 times the kinetic
-  energy of the impact, which the next substeps release. ``auto`` therefore caps
-  h omega_max <= IMPLICIT_MAX_H_OMEGA = 10 (1 substep on soft scenes): measured on the env's
-  stiff scene (ks = 1e5, omega_max = 2000 rad/s, 1e4 random actions), 1, 2 and 4 substeps per
-  50 ms action (h omega = 100, 50, 25) gave 36, 2 and 0 steps flagged diverged.
+  1 / sqrt(1 + (h omega)^2) of its amplitude per substep (see docs/accuracy.md). The walls are
+  inside its solve (particles they hold stay on the plane within the solve, impacts are located
+  in time; ``physics/collisions.py``), so ``auto`` takes 1 substep: through the env with springs
+  of 1e5 to 1e7 N/m and 1 substep per 50 ms action, 1e4 random actions never diverge
+  (tests/test_contacts.py).
 
 ``stable_step`` finds h_max for the box by bisection on the exact amplification matrices, over a
 grid of (k, c) that includes the box corners (where the closed forms above put the worst case).
@@ -134,8 +132,6 @@ def spectral_radius(integrator: str, h: float, k, c) -> np.ndarray:
     return np.abs(np.linalg.eigvals(amplification(integrator, h, k, c))).max(axis=-1)
 
 
-# implicit_euler: largest h * omega_max ``auto_substeps`` takes (walls are resolved after the solve)
-IMPLICIT_MAX_H_OMEGA = 10.0
 
 # a grid over the (k, c) box, corners included; fractions of the box sides
 _K_FRACTIONS = np.linspace(0.0, 1.0, 49)
@@ -197,21 +193,18 @@ def auto_substeps(model: Model, integrator: str, ctrl_dt: float, safety: float =
     """Fewest substeps per ``ctrl_dt`` (s) that keep ``integrator`` stable on ``model``.
 
     The substep h = ctrl_dt / substeps is at most ``safety`` (in (0, 1]) times
-    ``stable_step(integrator, frequency_bounds(model))``; implicit_euler, stable at every h, takes
-    h omega_max <= IMPLICIT_MAX_H_OMEGA (see the module docstring), and scenes with nothing stiff
-    take 1. Raises ``ValueError`` when no step is stable (euler or midpoint without drag) or more
-    than ``max_substeps`` would be needed.
+    ``stable_step(integrator, frequency_bounds(model))``; implicit_euler, stable at every h
+    (see the module docstring), and scenes with nothing stiff take 1. Raises ``ValueError``
+    when no step is stable (euler or midpoint without drag) or more than ``max_substeps`` would
+    be needed.
     """
     check_choice("integrator", integrator, INTEGRATORS)
     check_positive("ctrl_dt", ctrl_dt)
     check_real("safety", safety, 0.0, 1.0, low_open=True)
     check_int("max_substeps", max_substeps, 1)
-    bounds = frequency_bounds(model)
     if integrator == "implicit_euler":
-        if bounds.omega_max == 0.0:
-            return 1
-        return min(max_substeps, max(1, math.ceil(
-            ctrl_dt * bounds.omega_max / IMPLICIT_MAX_H_OMEGA * (1.0 - 1e-12))))
+        return 1
+    bounds = frequency_bounds(model)
     h_max = stable_step(integrator, bounds)
     if h_max == math.inf:
         return 1

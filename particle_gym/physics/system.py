@@ -84,11 +84,12 @@ class ParticleSystem:
         # the integrator's workspace, for blocks of lane_width systems (lanes.py, "Lanes"), and
         # its parts for threads
         self.work, self.lane_width = lanes.new_work(self.num_envs, n, d, integrator,
-                                                    model.spring_ij)
+                                                    model.spring_ij, model.num_walls)
         self.parts = self.work.split(available_cores() if self.parallel else 1)
         self.threads = BlockThreads(len(self.parts) - 1) if len(self.parts) > 1 else None
         self.contacts = np.zeros(self.num_envs, dtype=np.int64)
         self.impacts = np.zeros(self.num_envs, dtype=np.int64)
+        self.fixes = np.zeros(self.num_envs, dtype=np.int64)
         self.healthy = np.ones(self.num_envs, dtype=np.bool_)
         self._force = np.zeros(shape)
         self._accel = np.zeros(shape)
@@ -174,9 +175,12 @@ class ParticleSystem:
     def step(self, h: float, num_substeps: int = 1) -> None:
         """Advance every system by ``num_substeps`` substeps of ``h`` seconds.
 
-        Collisions are resolved after every substep. Afterwards ``self.contacts`` (num_envs,)
-        holds each system's wall contacts during this call, ``self.impacts`` (num_envs,) those
-        of them that were impacts (the rest were resting contacts, ``collisions.collide``), and
+        The walls' contact model (``physics/collisions.py``) runs after every substep: impacts
+        located in time, resting contact held. Afterwards ``self.contacts`` (num_envs,) holds
+        each system's wall contacts during this call, ``self.impacts`` (num_envs,) those of them
+        that were impacts (the rest were resting contacts: a held particle counts one per
+        substep), ``self.fixes`` (num_envs,) how often the last line of defence moved a particle
+        back from behind a wall (past the cap of located impacts per substep), and
         ``self.healthy`` (num_envs,) whether its state is finite with all speeds <=
         ``speed_limit``. ``h`` and ``num_substeps`` are trusted here (the hot path); callers
         validate them once.
@@ -195,7 +199,8 @@ class ParticleSystem:
         if a state array was replaced (the integrator, the lane width and d are compiled in)."""
         state = self.state
         stepping = lanes.Stepping(float(h), int(num_substeps))
-        report = lanes.Report(self.contacts, self.impacts, self.healthy, float(self.speed_limit))
+        report = lanes.Report(self.contacts, self.impacts, self.fixes, self.healthy,
+                              float(self.speed_limit))
 
         def args(part):
             return (self.model, state, stepping, part, report, INTEGRATORS[self.integrator].code,

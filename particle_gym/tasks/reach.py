@@ -87,11 +87,12 @@ class ChainReach(ChainTask):
     substeps: ``n_impacts`` impacts plus ``n_resting`` resting contacts, see below) and
     ``diverged``.
 
-    An *impact* is a particle reaching a wall fast enough to bounce (V' = V_T - k_r V_N); a
-    *resting contact* is one that the wall stops instead: a particle pressed onto the wall by the
-    forces, or arriving at under about three substeps' worth of the normal acceleration
-    (``physics.collisions.collide``). A chain lying still on the floor makes only resting
-    contacts, one per particle per substep.
+    An *impact* is a particle reaching a wall faster than the walls' rest speed (1 m/s): it
+    bounces, V' = V_T - k_r V_N, at the located time of the impact. A *resting contact* is a
+    particle the wall holds: one that arrived slower stays on the plane while the forces press
+    it onto it (it slides freely: there is no friction) and leaves when they pull it off
+    (``physics/collisions.py``). Each held particle counts one resting contact per substep, so a
+    chain lying still on the floor makes only resting contacts, one per particle per substep.
 
     ## Starting State
 
@@ -120,10 +121,10 @@ class ChainReach(ChainTask):
     The defaults: a 0.6 m chain of four 0.1 kg particles, all actuated with up to 1.5 N (1.5 times a
     particle's 0.98 N weight: the agent can lift the chain, but a random policy does not reach the
     target by chance), in a 2 m x 2 m box. The springs' fastest mode has
-    omega <= sqrt(4 k_s/m) = 63 rad/s, so RK4 at h = ctrl_dt/substeps = 0.0167 s runs at
-    h omega = 1.05, inside its 2.83 stability limit; the work-precision report
-    (``docs/accuracy.md``) picks rk4 x 3 as the cheapest setting with a position error below 1e-3 m
-    after 1 s of free motion. ``substeps="auto"`` takes the fewest substeps that keep the
+    omega <= sqrt(4 k_s/m) = 63 rad/s, so RK4 at h = ctrl_dt/substeps = 6.25 ms runs at
+    h omega = 0.39, inside its 2.83 stability limit; the work-precision report
+    (``docs/accuracy.md``) picks rk4 x 8 as the cheapest setting with a position error below 1e-3 m
+    after 1 s of the chain under random actions, bouncing off the walls. ``substeps="auto"`` takes the fewest substeps that keep the
     integrator stable on the scene (a Gershgorin bound on the spring graph's stiffest frequency and
     damping; ``particle_gym.physics.substeps``); the value in use is ``env.unwrapped.batch.substeps``
     and ``info["substeps"]`` at reset.
