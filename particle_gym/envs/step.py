@@ -147,9 +147,9 @@ def env_step(model, state, config, buffers, work, method, width, dim):
 
     Returns False, having changed nothing, if an entry of ``buffers.action`` is not finite; else
     True, with the results in ``buffers`` and the new state in ``state``. ``method`` (the
-    integrator's code), ``width`` (the lanes of ``work``) and ``dim`` are compiled in. (One
-    function, not a loop calling a per-block one: each level of compiled call costs about a
-    second of the first compile, see docs/benchmarks.md.)
+    integrator's code), ``width`` (the lanes of ``work``) and ``dim`` are compiled in. The
+    entry point of a step: the whole call tree below it is optimised and compiled to machine
+    code here, once (``physics.jit``, "inner kernels").
     """
     method = literally(method)
     width = literally(width)

@@ -224,8 +224,7 @@ def earliest_crossing(walls, x0, v0, x1, v1, span, dim):
 
 
 @kernel(**LANE_FLAGS)
-def settle_contacts(walls, x, v, held, holds, contacts, impacts, fixes, count_holds, tmp, width,
-                    dim):
+def settle_contacts(walls, x, v, held, holds, contacts, impacts, fixes, tmp, width, dim):
     """The instantaneous rules at the end of a substep (or at a located impact), for every pair
     and lane, in place on x, v (n, d, W):
 
@@ -234,10 +233,10 @@ def settle_contacts(walls, x, v, held, holds, contacts, impacts, fixes, count_ho
       ``contacts`` + 1), else stops, v_n <- 0;
     * one behind a wall is moved back onto the plane (the last line of defence; ``fixes`` + 1
       if it was more than TOUCH behind);
-    * ``held`` (n_walls, n, W) is set for the pairs now held (d <= TOUCH, v_n <= HOLD_SPEED),
-      and with ``count_holds`` each adds a resting contact to ``contacts``; ``holds``
-      (1 + n_walls n,) int64 lists the pairs held in some lane: holds[0] of them, then their
-      indices w n + i in wall-then-particle order.
+    * ``held`` (n_walls, n, W) is set for the pairs now held (d <= TOUCH, v_n <= HOLD_SPEED)
+      (:func:`count_resting` counts them as contacts); ``holds`` (1 + n_walls n,) int64 lists
+      the pairs held in some lane: holds[0] of them, then their indices w n + i in
+      wall-then-particle order.
 
     Where walls meet at less than 90 degrees and a particle was moved, the position passes
     repeat as described in the module docstring. A pair apart from its wall in every lane, or
@@ -271,8 +270,6 @@ def settle_contacts(walls, x, v, held, holds, contacts, impacts, fixes, count_ho
                     hold = (depth[lane] <= TOUCH) & (speed[lane] <= HOLD_SPEED)
                     held[w, i, lane] = 1.0 if hold else 0.0
                     count += hold
-                    if count_holds:
-                        contacts[lane] += hold
             else:
                 for lane in range(width):
                     d = depth[lane]
@@ -297,10 +294,7 @@ def settle_contacts(walls, x, v, held, holds, contacts, impacts, fixes, count_ho
                         d = 0.0
                     hold = d <= TOUCH and vn <= HOLD_SPEED
                     held[w, i, lane] = 1.0 if hold else 0.0
-                    if hold:
-                        count += 1
-                        if count_holds:
-                            contacts[lane] += 1
+                    count += hold
             if count > 0:
                 holds[0] += 1
                 holds[holds[0]] = w * n + i
@@ -326,3 +320,14 @@ def settle_contacts(walls, x, v, held, holds, contacts, impacts, fixes, count_ho
                             x[i, k, lane] -= depth[lane] * normal[w, k]
         if not penetrating:
             break
+
+
+@kernel(**LANE_FLAGS)
+def count_resting(held, holds, contacts):
+    """contacts[lane] += the pairs held in each lane (``held`` (n_walls, n, W), listed in
+    ``holds``, as :func:`settle_contacts` leaves them): a substep's resting contacts."""
+    n = held.shape[1]
+    for listed in range(holds[0]):
+        w, i = divmod(holds[1 + listed], n)
+        for lane in range(contacts.shape[0]):
+            contacts[lane] += held[w, i, lane] > 0.0

@@ -164,7 +164,7 @@ def add_winds(winds, t, f, tmp, width, dim):
                     f[i, k, lane] += winds.base[w, k] + winds.amplitude[w, k] * s_t[lane]
 
 
-@kernel(inline="always", **LANE_FLAGS)
+@kernel(forceinline=True, **LANE_FLAGS)
 def accelerations(dyn, x, v, t, ctrl, f, a, tmp, width, dim):
     """Derivative evaluation for a block (the handout's derivEval): clear the force accumulators
     ``f``, let every force object add its contribution at state (x, v, t), gather ``a = f/m``;
@@ -174,9 +174,9 @@ def accelerations(dyn, x, v, t, ctrl, f, a, tmp, width, dim):
 
     The control force ``ctrl`` (N, held constant over a step) is the first contribution; the
     model's force bundles follow (a kind the model does not have has zero rows). Outputs ``f``
-    (N) and ``a`` (m/s^2), both (n, d, W). Compiled into each caller, from one call site there
-    (a call passing the bundles costs about as much as a small chain's evaluation; the same goes
-    for the attractor and wind calls below when a model has them).
+    (N) and ``a`` (m/s^2), both (n, d, W). Inlined by LLVM into each caller, from one call site
+    there (``forceinline``: a call passing the bundles costs about as much as a small chain's
+    evaluation; the same goes for the attractor and wind calls below when a model has them).
     """
     n = x.shape[0]
     # 1. clear the accumulators; the control force is the first contribution

@@ -3,12 +3,14 @@
 Each explicit method advances a block of W systems (``lanes``: x, v, ctrl (n, d, W) and t (W,),
 see ``lanes.py``) by one substep of ``h`` seconds in place, written from its textbook definition
 on the phase-space vector y = [x, v] with dy/dt = [v, a(x, v, t)] (``forces.accelerations`` of
-the model's ``dyn``, a ``forces.Dynamics``). Each is compiled into the driver that calls it
-(``inline="always"``: a call of a function taking the driver's bundles costs as much as a small
-chain's substep), and calls the derivative evaluation from one place, which is compiled in too.
-A function compiled into its caller so must not assign to an element of a bundle's array
-through the bundle (``scratch.t_stage[lane] = ...``): numba's inliner loses such writes. Bind the
-array to a name first (``t_stage = scratch.t_stage``); the golden trajectories catch it.
+the model's ``dyn``, a ``forces.Dynamics``). Each is compiled once per lane width and d, and
+LLVM inlines it into every driver that calls it (``forceinline``: a call of a function taking
+the driver's bundles costs as much as a small chain's substep); it calls the derivative
+evaluation from one place, inlined the same way. (numba's own inliner, ``inline="always"``,
+gave the same machine code but typed the method again at every call site: most of a cold
+compile.) A function that numba inlines must not assign to an element of a bundle's array
+through the bundle (``scratch.t_stage[lane] = ...``): numba's inliner loses such writes. Bind
+the array to a name first (``t_stage = scratch.t_stage``); the golden trajectories catch it.
 ``scratch`` is the block's named workspace. Implicit Euler (``implicit.py``) solves one system
 per block.
 
@@ -34,7 +36,7 @@ from particle_gym.physics.jit import LANE_FLAGS, kernel
 # --- the methods ----------------------------------------------------------------------------
 
 
-@kernel(inline="always", **LANE_FLAGS)
+@kernel(forceinline=True, **LANE_FLAGS)
 def euler(dyn, lanes, h, scratch, width, dim):
     """Explicit Euler: y <- y + h f(y)."""
     size = lanes.x.size
@@ -46,7 +48,7 @@ def euler(dyn, lanes, h, scratch, width, dim):
         vf[j] += h * af[j]
 
 
-@kernel(inline="always", **LANE_FLAGS)
+@kernel(forceinline=True, **LANE_FLAGS)
 def semi_implicit_euler(dyn, lanes, h, scratch, width, dim):
     """Semi-implicit (symplectic) Euler: v <- v + h a(x, v); x <- x + h v (the new v)."""
     size = lanes.x.size
@@ -58,7 +60,7 @@ def semi_implicit_euler(dyn, lanes, h, scratch, width, dim):
         xf[j] += h * vf[j]
 
 
-@kernel(inline="always", **LANE_FLAGS)
+@kernel(forceinline=True, **LANE_FLAGS)
 def midpoint(dyn, lanes, h, scratch, width, dim):
     """Explicit midpoint: y <- y + h f(y + (h/2) f(y)). (Stages in a loop around one
     derivative evaluation, which is compiled in once; stage 0 evaluates at y itself, the
@@ -86,7 +88,7 @@ def midpoint(dyn, lanes, h, scratch, width, dim):
                 vf[j] += h * af[j]
 
 
-@kernel(inline="always", **LANE_FLAGS)
+@kernel(forceinline=True, **LANE_FLAGS)
 def rk4(dyn, lanes, h, scratch, width, dim):
     """Classical Runge-Kutta:
     k1 = f(y), k2 = f(y + h/2 k1), k3 = f(y + h/2 k2), k4 = f(y + h k3),
@@ -152,7 +154,7 @@ def nothing_to_begin(dyn, lanes, scratch, width, dim):
     return None
 
 
-@kernel(inline="always", **LANE_FLAGS)
+@kernel(forceinline=True, **LANE_FLAGS)
 def verlet(dyn, lanes, h, scratch, width, dim):
     """Velocity Verlet: x <- x + h v + h^2/2 a;  v_half = v + h/2 a;
     a' = a(x, v_pred, t + h) with v_pred = v_half + h/2 a = v + h a;  v <- v_half + h/2 a';

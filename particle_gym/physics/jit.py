@@ -40,7 +40,11 @@ import threading
 
 import numba
 from numba.core.caching import CompileResultCacheImpl, FunctionCache, _CacheLocator
+from numba.core.codegen import JITCodeLibrary
+from numba.core.compiler import CompilerBase, DefaultPassBuilder
+from numba.core.compiler_machinery import register_pass
 from numba.core.registry import CPUDispatcher
+from numba.core.typed_passes import NativeLowering
 
 logger = logging.getLogger("particle_gym")
 
@@ -211,6 +215,85 @@ class PackageCache(FunctionCache):
                     os.remove(os.path.join(self._cache_path, name))
 
 
+# --- inner kernels: code that is only ever linked into its callers ---------------------------
+#
+# numba compiles every function into a library of its own: it optimises the library's module
+# (LLVM's module passes) and generates its machine code, and a caller links the callee's module
+# into its own and optimises and generates the whole again. A kernel called from compiled code
+# only is never run from its own library, so for it both are wasted work, repeated at every level
+# of the call tree. Its library here keeps the function-level optimisation (which shrinks the
+# code before it is linked) and stops there; the entry point that finally links it optimises and
+# generates the whole tree once.
+
+
+class _LinkOnlyLibrary(JITCodeLibrary):
+    """The library of a kernel called from compiled code only: no module passes, no machine
+    code; callers link its (function-optimised) module. Cached as bitcode."""
+
+    def _optimize_final_module(self):
+        pass  # the caller's module passes optimise this code, inlined where it is called
+
+    def _finalize_final_module(self):
+        self._finalize_dynamic_globals()
+        self._verify_declare_only_symbols()
+        self._finalized = True  # not added to the execution engine: nothing runs from here
+
+    def get_pointer_to_function(self, name):
+        self._ensure_finalized()
+        return 0  # no machine code (and no Python wrapper: compiled code calls it)
+
+    def serialize_using_object_code(self):
+        return self.serialize_using_bitcode()
+
+    @property
+    def codegen(self):
+        return _EnvlessCodegen(self._codegen)
+
+
+class _EnvlessCodegen:
+    """The codegen of a :class:`_LinkOnlyLibrary` as numba's lowering sees it: its function's
+    environment (the Python objects of an object-mode call) is never set, as the function is
+    not in the execution engine and, compiled with ``nopython``, touches no Python object."""
+
+    def __init__(self, codegen):
+        self._codegen = codegen
+
+    def set_env(self, env_name, env):
+        pass
+
+    def __getattr__(self, name):
+        return getattr(self._codegen, name)
+
+
+@register_pass(mutates_CFG=True, analysis_only=False)
+class _LinkOnlyLowering(NativeLowering):
+    """numba's lowering into a :class:`_LinkOnlyLibrary`."""
+
+    _name = "native_lowering_link_only"
+
+    def run_pass(self, state):
+        if state.library is None:
+            state.library = _LinkOnlyLibrary(state.targetctx.codegen(),
+                                             state.func_id.func_qualname)
+            state.library.enable_object_caching()
+        return super().run_pass(state)
+
+
+class _InnerCompiler(CompilerBase):
+    """numba's nopython pipeline, lowering into a :class:`_LinkOnlyLibrary`."""
+
+    def define_pipelines(self):
+        pm = DefaultPassBuilder.define_nopython_pipeline(self.state)
+        pm.passes = [(_LinkOnlyLowering if p is NativeLowering else p, d) for p, d in pm.passes]
+        pm.finalize()
+        return [pm]
+
+
+# the options of a kernel called from compiled code only (``@overload`` implementations too):
+# no wrappers for calls from Python or through C pointers, and a link-only library
+INNER = dict(no_cpython_wrapper=True, no_cfunc_wrapper=True, pipeline_class=_InnerCompiler)
+
+
 class _InnerDispatcher(CPUDispatcher):
     """A compiled function called from compiled code only (:func:`kernel` without ``entry``):
     numba builds it without the wrappers that let Python call it, so a call from Python is
@@ -225,15 +308,16 @@ def kernel(fn=None, *, entry: bool = False, **flags):
     """``numba.njit(**flags)`` with the package's cache (none if :data:`CACHE_DIR` is None).
 
     ``entry``: the function is called from Python (an entry point, bound with :func:`bind`).
-    Any other function is called from compiled code only and is compiled without numba's
-    wrappers for calls from Python and through C function pointers (``no_cpython_wrapper``,
-    ``no_cfunc_wrapper``): the Python wrapper unboxes every array of every bundle argument, and
-    generating and optimising it for a function taking a whole model cost about as much as the
-    function itself (docs/benchmarks.md, "Start-up"). Use as ``@kernel`` or
+    Any other function is called from compiled code only: it is compiled without numba's
+    wrapper for calls from Python (``no_cpython_wrapper``: the wrapper unboxes every array of
+    every bundle argument, and generating and optimising it for a function taking a whole model
+    cost about as much as the function itself, docs/benchmarks.md, "Start-up") and into a
+    link-only library (:data:`INNER`). No function gets the wrapper for calls through a C
+    function pointer (``no_cfunc_wrapper``), which nothing here uses. Use as ``@kernel`` or
     ``@kernel(entry=True, ...)``.
     """
     def wrap(f):
-        wrappers = {} if entry else dict(no_cpython_wrapper=True, no_cfunc_wrapper=True)
+        wrappers = dict(no_cfunc_wrapper=True) if entry else INNER
         dispatcher = numba.njit(**flags, **wrappers)(f)
         if not entry:
             dispatcher.__class__ = _InnerDispatcher

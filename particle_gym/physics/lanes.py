@@ -34,6 +34,7 @@ from particle_gym.physics.collisions import (
     POLISH_ITERATIONS,
     POLISH_TOLERANCE,
     TOUCH,
+    count_resting,
     earliest_crossing,
     nearest_wall_depths,
     settle_contacts,
@@ -41,7 +42,7 @@ from particle_gym.physics.collisions import (
 from particle_gym.physics.forces import accelerations, dynamics, energy
 from particle_gym.physics.implicit import ImplicitScratch, new_implicit_scratch, spring_bandwidth
 from particle_gym.physics.integrators import INTEGRATORS
-from particle_gym.physics.jit import LANE_FLAGS, kernel
+from particle_gym.physics.jit import INNER, LANE_FLAGS, kernel
 
 # Systems per block for the explicit integrators: the measured optimum on the vector env
 # (docs/benchmarks.md, "Lanes").
@@ -244,9 +245,8 @@ def run_substeps(model, lanes, stepping, scratch, events, method, width, dim):
     integrator's code), ``width`` = W and ``dim`` = d are compile-time constants. Compiled code
     only.
 
-    A compiled function of its own, called once per block: the integrator, the derivative
-    evaluation and the forces are inlined into this small body. Inlined into the larger
-    ``advance_block`` they took numba several times as long to compile.
+    A compiled function of its own, called once per block, into which LLVM inlines the
+    integrator, the derivative evaluation and the forces.
     """
     raise TypeError("run_substeps is called from compiled code only")
 
@@ -260,10 +260,9 @@ def integrate(dyn, lanes, h, scratch, method, width, dim):
 
 def _substep_loop(info):
     """:func:`run_substeps` for the integrator of ``info`` (an ``IntegratorInfo``): its
-    ``begin`` and ``substep`` are compiled into the loop (inlined where they are marked so) and
-    no other method is compiled at all. (The loop is a closure over the two functions so that
-    numba inlines them before typing: dispatching on the method's code inside one compiled body
-    had numba compile the integrator twice, once to type the dispatch and once inlined.)"""
+    ``begin`` and ``substep`` are called from the loop (and inlined there by LLVM) and no other
+    method is compiled at all. (The loop is a closure over the two functions: dispatching on the
+    method's code inside one compiled body had numba type every method.)"""
     begin, substep = info.begin, info.substep
 
     def loop(model, lanes, stepping, scratch, events, method, width, dim):
@@ -276,7 +275,7 @@ def _substep_loop(info):
         dyn = dynamics(model, scratch.held, holds)
         if has_walls:  # the holds of the call's starting state (nothing is counted)
             settle_contacts(walls, lanes.x, lanes.v, scratch.held, holds, lanes.contacts,
-                            lanes.impacts, lanes.fixes, False, scratch.tmp, width, dim)
+                            lanes.impacts, lanes.fixes, scratch.tmp, width, dim)
         begin(dyn, lanes, scratch, width, dim)
         for _ in range(stepping.num_substeps):
             if has_walls:
@@ -290,7 +289,8 @@ def _substep_loop(info):
                             locate_impacts(model, lanes, scratch, events, lane, h, method, dim)
                 if smallest <= TOUCH or holds[0] != 0:  # (else nothing is on a wall)
                     settle_contacts(walls, lanes.x, lanes.v, scratch.held, holds, lanes.contacts,
-                                    lanes.impacts, lanes.fixes, True, scratch.tmp, width, dim)
+                                    lanes.impacts, lanes.fixes, scratch.tmp, width, dim)
+                    count_resting(scratch.held, holds, lanes.contacts)
             for lane in range(width):
                 t[lane] += h
 
@@ -331,13 +331,13 @@ def _literal_constants(name, constants):
                                  f"constants (numba.literally), got {constants}")
 
 
-@overload(run_substeps, jit_options=LANE_FLAGS, prefer_literal=True)
+@overload(run_substeps, jit_options=dict(LANE_FLAGS, **INNER), prefer_literal=True)
 def _run_substeps(model, lanes, stepping, scratch, events, method, width, dim):
     _literal_constants("run_substeps", (method, width, dim))
     return _SUBSTEP_LOOPS[method.literal_value]
 
 
-@overload(integrate, jit_options=LANE_FLAGS, prefer_literal=True)
+@overload(integrate, jit_options=dict(LANE_FLAGS, **INNER), prefer_literal=True)
 def _integrate(dyn, lanes, h, scratch, method, width, dim):
     _literal_constants("integrate", (method, width, dim))
     return _ONE_SUBSTEPS[method.literal_value]
@@ -438,7 +438,7 @@ def locate_impacts(model, lanes, scratch, events, lane, h, method, dim):
     a = one_scratch.a
     for event in range(MAX_EVENTS_PER_SUBSTEP + 1):
         remaining = h - elapsed
-        settle_contacts(walls, x0, v0, held, holds, contacts, impacts, fixes, False,
+        settle_contacts(walls, x0, v0, held, holds, contacts, impacts, fixes,
                         one_scratch.tmp, 1, dim)
         if event == 0:  # the block's own step of the whole substep: no need to repeat it
             for i in range(n):
@@ -472,7 +472,7 @@ def locate_impacts(model, lanes, scratch, events, lane, h, method, dim):
             # plane the forces push back in during the step): it stops there and is held
             for k in range(dim):
                 v[pi, k, 0] -= vn * walls.normal[pw, k]
-        settle_contacts(walls, x, v, held, holds, contacts, impacts, fixes, False,
+        settle_contacts(walls, x, v, held, holds, contacts, impacts, fixes,
                         one_scratch.tmp, 1, dim)
         restart(x0, v0, x, v)
         elapsed += s
@@ -483,7 +483,7 @@ def locate_impacts(model, lanes, scratch, events, lane, h, method, dim):
             scratch.a[i, k, lane] = a[i, k, 0]
 
 
-@kernel(**LANE_FLAGS)
+@kernel(inline="always", **LANE_FLAGS)
 def advance_block(model, state, stepping, work, block, method, width, dim):
     """Advance the systems of block ``block`` of ``work`` (block B = work.first_block + block of
     the batch: systems B * W .. B * W + W - 1) by ``stepping.num_substeps`` substeps of
@@ -494,11 +494,9 @@ def advance_block(model, state, stepping, work, block, method, width, dim):
     (s) are left in ``work.lanes.t[block]`` and their wall contacts and impacts in
     ``work.lanes.contacts[block]``, ``work.lanes.impacts[block]``; ``state.t`` itself is not
     written (the env step keeps the old time of a step it rolls back). Returns the number of
-    systems in the block.
+    systems in the block. ``method``, ``width`` and ``dim`` are the caller's compile-time
+    constants; compiled into its caller (one level of compiled call less to compile).
     """
-    method = literally(method)
-    width = literally(width)
-    dim = literally(dim)
     x, v, ctrl = state.x, state.v, state.control
     num_envs, n = x.shape[0], x.shape[1]
     first = (work.first_block + block) * width
