@@ -242,3 +242,57 @@ def test_a_kernel_that_is_not_an_entry_point_refuses_calls_from_python():
     with pytest.raises(TypeError, match="not an entry point"):
         jit.bind(finite_and_slower_than, (x, x, 1.0))
     assert numba.njit(lambda x: finite_and_slower_than(x, x, 1.0))(x)  # from compiled code
+
+
+# --- inner kernels: link-only libraries -------------------------------------------------------
+
+
+def test_an_inner_kernel_has_no_machine_code_of_its_own_and_its_callers_run_it():
+    """With the options of every inner kernel (``jit.INNER``; no disk cache here, so the
+    compile happens in this test) the library is link-only: not in numba's execution engine,
+    so its code runs only where a caller linked and compiled it."""
+
+    def affine(x, scale):
+        return scale * x + 1.0
+
+    inner = numba.njit(**jit.INNER)(affine)
+    caller = numba.njit(lambda x: inner(x, 3.0))
+    assert caller(2.0) == 7.0
+    (compiled_inner,) = inner.overloads.values()
+    (compiled_caller,) = caller.overloads.values()
+    assert type(compiled_inner.library) is jit._LinkOnlyLibrary
+    engine = compiled_inner.library._codegen._engine
+    assert not engine.is_symbol_defined(compiled_inner.fndesc.mangled_name)
+    assert engine.is_symbol_defined(compiled_caller.fndesc.llvm_cpython_wrapper_name)
+
+
+# one integrator's step, then another's in a later process: the second compiles its entry points
+# from the inner kernels the first cached (accelerations, settle_contacts, ...), loaded as bitcode
+STEP_PROBE = textwrap.dedent("""
+    import sys
+    from particle_gym.physics import ModelBuilder, ParticleSystem
+    b = ModelBuilder(dim=2)
+    b.add_particle([0.0, 1.0], mass=2.0)
+    b.add_particle([0.3, 1.2], mass=1.0)
+    b.add_gravity([0.0, -9.81])
+    b.add_spring(0, 1, stiffness=50.0, damping=0.5)
+    b.add_wall([0.0, 0.0], [0.0, 1.0], restitution=0.5)
+    system = ParticleSystem(b.finalize(), integrator=sys.argv[1])
+    system.step(0.01, 150)
+    print("RESULT", system.x.tobytes().hex(), system.v.tobytes().hex())
+""")
+
+
+@pytest.mark.slow
+def test_entry_points_built_from_cached_inner_kernels_give_the_same_bits(package_copy):
+    root, env = package_copy
+
+    def run(integrator, cache):
+        out = subprocess.run([sys.executable, "-c", STEP_PROBE, integrator], cwd=root,
+                             env=dict(env, NUMBA_CACHE_DIR=str(root / cache)),
+                             capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, out.stderr[-3000:]
+        return [x for x in out.stdout.splitlines() if x.startswith("RESULT")][-1]
+
+    run("rk4", "shared")
+    assert run("midpoint", "shared") == run("midpoint", "fresh")
