@@ -14,7 +14,11 @@ Three things are printed:
    same arithmetic in the same order, and for implicit Euler to ``--tolerance`` relative to the
    state's scale (max abs difference of x over max(1 m, max |x|), of v over max(1 m/s,
    max |v|)): the numpy side solves each substep's linear system with ``np.linalg.solve``, the
-   kernels by block Thomas elimination (a chain), and the two round differently. Each system's
+   kernels by block Thomas elimination (a chain), and the two round differently. That
+   difference is compared substep by substep, the numpy side restarting each substep from the
+   kernels' state: over a run it grows, through the located impacts (a crossing time found on
+   a state off by round-off), and once it tips a contact decision (an arrival held or bounced)
+   the other way it is as large as the step. Each system's
    wall contacts, impacts and fixes must also be equal, and there must be impacts (the column
    "re-stepped" shows how many system-substeps went through the located-impact path). The
    script exits with status 1 if they do not agree.
@@ -607,7 +611,10 @@ class NumpySystem:
 def check_agreement(model, num_envs: int, substeps: int, tolerance: float) -> list[list[str]]:
     """Run both implementations ``substeps`` substeps (in calls of 10) from the same start.
 
-    Besides the states, each system's wall contacts, impacts and fixes must be the same on
+    The largest difference over the calls is reported; implicit Euler runs in calls of one
+    substep, the numpy side restarting from the kernels' state (module docstring). Besides the
+    states, each
+    system's wall contacts, impacts and fixes must be the same on
     both sides, and there must be impacts (so that the located-impact path was exercised: the
     column "re-stepped" counts the system-substeps the numpy side stepped again through them).
     """
@@ -621,15 +628,21 @@ def check_agreement(model, num_envs: int, substeps: int, tolerance: float) -> li
         counts_c = np.zeros((3, num_envs), dtype=np.int64)  # contacts, impacts, fixes
         counts_np = np.zeros((3, num_envs), dtype=np.int64)
         restepped = 0
-        for _ in range(substeps // 10):
-            sys_c.step(H, 10)
+        dx = dv = 0.0
+        bitwise = True
+        # implicit Euler substep by substep, from the kernels' state (module docstring)
+        per_call = 1 if name == "implicit_euler" else 10
+        for _ in range(substeps // per_call):
+            sys_c.step(H, per_call)
             counts_c += np.stack([sys_c.contacts, sys_c.impacts, sys_c.fixes])
-            x, v, t, tally, _ = ref.step(x, v, t, ctrl, H, 10)
+            x, v, t, tally, _ = ref.step(x, v, t, ctrl, H, per_call)
             counts_np += np.stack([tally.contacts, tally.impacts, tally.fixes])
             restepped += int(tally.restepped.sum())
-        dx = float(np.abs(sys_c.x - x).max())
-        dv = float(np.abs(sys_c.v - v).max())
-        bitwise = np.array_equal(sys_c.x, x) and np.array_equal(sys_c.v, v)
+            dx = max(dx, float(np.abs(sys_c.x - x).max()))
+            dv = max(dv, float(np.abs(sys_c.v - v).max()))
+            bitwise = bitwise and np.array_equal(sys_c.x, x) and np.array_equal(sys_c.v, v)
+            if name == "implicit_euler":
+                x, v = sys_c.x.copy(), sys_c.v.copy()
         # relative to the state's scale (at least 1 m, 1 m/s): the implicit solves of the two
         # sides round differently (see the module docstring); the explicit methods must match
         # bit for bit
