@@ -35,6 +35,8 @@ class ImplicitScratch(NamedTuple):
         off: (d, n, d) the blocks (i, i + 1) likewise.
         band: (d (b + 1), n d) the lower band of any other spring graph's matrix
             (band[k, R] = A[R, R - k]); (1, 1) and unused for a chain.
+        diag_saved, rhs_saved: (d, n, d) and (n, d), a chain's diagonal blocks and right-hand
+            side kept across the free solve when walls hold particles (the solve overwrites them).
         bandwidth: b = max |i - j| over the springs (0 without springs; <= 1 is a chain).
     """
 
@@ -43,6 +45,8 @@ class ImplicitScratch(NamedTuple):
     diag: np.ndarray
     off: np.ndarray
     band: np.ndarray
+    diag_saved: np.ndarray
+    rhs_saved: np.ndarray
     bandwidth: int
 
 
@@ -58,7 +62,8 @@ def new_implicit_scratch(blocks: int, n: int, d: int, bandwidth: int) -> Implici
     band = (d * (bandwidth + 1), n * d) if bandwidth > 1 else (1, 1)
     return ImplicitScratch(np.zeros((blocks, n, d)), np.zeros((blocks, n, d)),
                            np.zeros((blocks, d, n, d)), np.zeros((blocks, d, n, d)),
-                           np.zeros((blocks, *band)), bandwidth)
+                           np.zeros((blocks, *band)), np.zeros((blocks, d, n, d)),
+                           np.zeros((blocks, n, d)), bandwidth)
 
 
 @kernel(inline="always", **LANE_FLAGS)
@@ -316,12 +321,23 @@ def implicit_euler(dyn, lanes, h, scratch, width, dim):
     work = scratch.implicit
     assemble(dyn, lanes, h, scratch, dim)
     if work.bandwidth <= 1 and dyn.holds[0] != 0:
+        # the free solve overwrites the diagonal blocks and the right-hand side (not ``off``):
+        # keep them for the filtered solve instead of assembling again
+        diag, rhs = work.diag, work.rhs
+        diag_saved, rhs_saved = work.diag_saved, work.rhs_saved
+        for i in range(n):
+            for r in range(dim):
+                rhs_saved[i, r] = rhs[i, r]
+                for c in range(dim):
+                    diag_saved[r, i, c] = diag[r, i, c]
         solve_block_tridiagonal(work, n, dim)
         free_dv = scratch.xt.reshape((n, dim))  # (the explicit methods' stage state; free here)
         for i in range(n):
             for k in range(dim):
-                free_dv[i, k] = work.rhs[i, k]
-        assemble(dyn, lanes, h, scratch, dim)
+                free_dv[i, k] = rhs[i, k]
+                rhs[i, k] = rhs_saved[i, k]
+                for c in range(dim):
+                    diag[k, i, c] = diag_saved[k, i, c]
         constrain_to_walls(dyn, lanes.v.reshape((n, dim)), free_dv, work, n, dim)
     if work.bandwidth <= 1:
         solve_block_tridiagonal(work, n, dim)
