@@ -39,25 +39,25 @@ from particle_gym.physics.jit import LANE_FLAGS, kernel
 @kernel(forceinline=True, **LANE_FLAGS)
 def euler(dyn, lanes, h, scratch, width, dim):
     """Explicit Euler: y <- y + h f(y)."""
-    size = lanes.x.size
-    xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
-    accelerations(dyn, lanes.x, lanes.v, lanes.t, lanes.ctrl, scratch.f, scratch.a,
-                  scratch.tmp, width, dim)
-    for j in range(size):
-        xf[j] += h * vf[j]
-        vf[j] += h * af[j]
+    x, v, a = lanes.x, lanes.v, scratch.a
+    accelerations(dyn, x, v, lanes.t, lanes.ctrl, scratch.f, a, scratch.tmp, width, dim)
+    for i in range(x.shape[0]):
+        for k in range(dim):
+            for lane in range(width):
+                x[i, k, lane] += h * v[i, k, lane]
+                v[i, k, lane] += h * a[i, k, lane]
 
 
 @kernel(forceinline=True, **LANE_FLAGS)
 def semi_implicit_euler(dyn, lanes, h, scratch, width, dim):
     """Semi-implicit (symplectic) Euler: v <- v + h a(x, v); x <- x + h v (the new v)."""
-    size = lanes.x.size
-    xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
-    accelerations(dyn, lanes.x, lanes.v, lanes.t, lanes.ctrl, scratch.f, scratch.a,
-                  scratch.tmp, width, dim)
-    for j in range(size):
-        vf[j] += h * af[j]
-        xf[j] += h * vf[j]
+    x, v, a = lanes.x, lanes.v, scratch.a
+    accelerations(dyn, x, v, lanes.t, lanes.ctrl, scratch.f, a, scratch.tmp, width, dim)
+    for i in range(x.shape[0]):
+        for k in range(dim):
+            for lane in range(width):
+                v[i, k, lane] += h * a[i, k, lane]
+                x[i, k, lane] += h * v[i, k, lane]
 
 
 @kernel(forceinline=True, **LANE_FLAGS)
@@ -65,9 +65,9 @@ def midpoint(dyn, lanes, h, scratch, width, dim):
     """Explicit midpoint: y <- y + h f(y + (h/2) f(y)). (Stages in a loop around one
     derivative evaluation, which is compiled in once; stage 0 evaluates at y itself, the
     later stages at the stage state in ``scratch.xt``, ``scratch.vt``.)"""
-    size = lanes.x.size
-    xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
-    xtf, vtf = scratch.xt.reshape(size), scratch.vt.reshape(size)
+    x, v, a = lanes.x, lanes.v, scratch.a
+    xt, vt = scratch.xt, scratch.vt
+    n = x.shape[0]
     t, t_stage = lanes.t, scratch.t_stage
     for stage in range(2):
         if stage == 0:
@@ -77,15 +77,19 @@ def midpoint(dyn, lanes, h, scratch, width, dim):
         accelerations(dyn, x_at, v_at, t_at, lanes.ctrl, scratch.f, scratch.a,
                       scratch.tmp, width, dim)
         if stage == 0:
-            for j in range(size):
-                xtf[j] = xf[j] + 0.5 * h * vf[j]
-                vtf[j] = vf[j] + 0.5 * h * af[j]
+            for i in range(n):
+                for k in range(dim):
+                    for lane in range(width):
+                        xt[i, k, lane] = x[i, k, lane] + 0.5 * h * v[i, k, lane]
+                        vt[i, k, lane] = v[i, k, lane] + 0.5 * h * a[i, k, lane]
             for lane in range(width):
                 t_stage[lane] = t[lane] + 0.5 * h
         else:
-            for j in range(size):
-                xf[j] += h * vtf[j]
-                vf[j] += h * af[j]
+            for i in range(n):
+                for k in range(dim):
+                    for lane in range(width):
+                        x[i, k, lane] += h * vt[i, k, lane]
+                        v[i, k, lane] += h * a[i, k, lane]
 
 
 @kernel(forceinline=True, **LANE_FLAGS)
@@ -96,15 +100,16 @@ def rk4(dyn, lanes, h, scratch, width, dim):
     (Stages in a loop around one derivative evaluation, which is compiled in once; stage 0
     evaluates at y itself, the later stages at the stage state in ``scratch.xt``,
     ``scratch.vt``.)"""
-    size = lanes.x.size
-    xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
-    x0, v0 = scratch.x0.reshape(size), scratch.v0.reshape(size)
-    xtf, vtf = scratch.xt.reshape(size), scratch.vt.reshape(size)
-    acc_x, acc_v = scratch.acc_x.reshape(size), scratch.acc_v.reshape(size)
+    x, v, a = lanes.x, lanes.v, scratch.a
+    x0, v0, xt, vt = scratch.x0, scratch.v0, scratch.xt, scratch.vt
+    acc_x, acc_v = scratch.acc_x, scratch.acc_v
+    n = x.shape[0]
     t, t_stage = lanes.t, scratch.t_stage
-    for j in range(size):
-        x0[j] = xf[j]
-        v0[j] = vf[j]
+    for i in range(n):
+        for k in range(dim):
+            for lane in range(width):
+                x0[i, k, lane] = x[i, k, lane]
+                v0[i, k, lane] = v[i, k, lane]
     for stage in range(4):
         if stage == 0:
             x_at, v_at, t_at = lanes.x, lanes.v, t
@@ -113,31 +118,41 @@ def rk4(dyn, lanes, h, scratch, width, dim):
         accelerations(dyn, x_at, v_at, t_at, lanes.ctrl, scratch.f, scratch.a,
                       scratch.tmp, width, dim)
         if stage == 0:  # k1 = f(y)
-            for j in range(size):
-                acc_x[j] = v0[j]
-                acc_v[j] = af[j]
-                xtf[j] = x0[j] + 0.5 * h * v0[j]
-                vtf[j] = v0[j] + 0.5 * h * af[j]
+            for i in range(n):
+                for k in range(dim):
+                    for lane in range(width):
+                        acc_x[i, k, lane] = v0[i, k, lane]
+                        acc_v[i, k, lane] = a[i, k, lane]
+                        xt[i, k, lane] = x0[i, k, lane] + 0.5 * h * v0[i, k, lane]
+                        vt[i, k, lane] = v0[i, k, lane] + 0.5 * h * a[i, k, lane]
             for lane in range(width):
                 t_stage[lane] = t[lane] + 0.5 * h
         elif stage == 1:  # k2 = f(y + h/2 k1)
-            for j in range(size):
-                acc_x[j] += 2.0 * vtf[j]
-                acc_v[j] += 2.0 * af[j]
-                xtf[j] = x0[j] + 0.5 * h * vtf[j]
-                vtf[j] = v0[j] + 0.5 * h * af[j]
+            for i in range(n):
+                for k in range(dim):
+                    for lane in range(width):
+                        acc_x[i, k, lane] += 2.0 * vt[i, k, lane]
+                        acc_v[i, k, lane] += 2.0 * a[i, k, lane]
+                        xt[i, k, lane] = x0[i, k, lane] + 0.5 * h * vt[i, k, lane]
+                        vt[i, k, lane] = v0[i, k, lane] + 0.5 * h * a[i, k, lane]
         elif stage == 2:  # k3 = f(y + h/2 k2)
-            for j in range(size):
-                acc_x[j] += 2.0 * vtf[j]
-                acc_v[j] += 2.0 * af[j]
-                xtf[j] = x0[j] + h * vtf[j]
-                vtf[j] = v0[j] + h * af[j]
+            for i in range(n):
+                for k in range(dim):
+                    for lane in range(width):
+                        acc_x[i, k, lane] += 2.0 * vt[i, k, lane]
+                        acc_v[i, k, lane] += 2.0 * a[i, k, lane]
+                        xt[i, k, lane] = x0[i, k, lane] + h * vt[i, k, lane]
+                        vt[i, k, lane] = v0[i, k, lane] + h * a[i, k, lane]
             for lane in range(width):
                 t_stage[lane] = t[lane] + h
         else:  # k4 = f(y + h k3)
-            for j in range(size):
-                xf[j] = x0[j] + (h / 6.0) * (acc_x[j] + vtf[j])
-                vf[j] = v0[j] + (h / 6.0) * (acc_v[j] + af[j])
+            for i in range(n):
+                for k in range(dim):
+                    for lane in range(width):
+                        x[i, k, lane] = x0[i, k, lane] + (h / 6.0) * (acc_x[i, k, lane]
+                                                                      + vt[i, k, lane])
+                        v[i, k, lane] = v0[i, k, lane] + (h / 6.0) * (acc_v[i, k, lane]
+                                                                      + a[i, k, lane])
 
 
 @kernel(**LANE_FLAGS)
@@ -168,20 +183,22 @@ def verlet(dyn, lanes, h, scratch, width, dim):
     Warren's (1997) modified velocity Verlet. Cost: on pure damping (a = -c v) the real-axis
     stability limit is h c <= 1 (2 at v_half).
     """
-    size = lanes.x.size
-    xf, vf, af = lanes.x.reshape(size), lanes.v.reshape(size), scratch.a.reshape(size)
-    vtf = scratch.vt.reshape(size)
+    x, v, a, vt = lanes.x, lanes.v, scratch.a, scratch.vt
+    n = x.shape[0]
     t, t_stage = lanes.t, scratch.t_stage
-    for j in range(size):
-        xf[j] += h * vf[j] + 0.5 * h * h * af[j]
-        vf[j] += 0.5 * h * af[j]
-        vtf[j] = vf[j] + 0.5 * h * af[j]
+    for i in range(n):
+        for k in range(dim):
+            for lane in range(width):
+                x[i, k, lane] += h * v[i, k, lane] + 0.5 * h * h * a[i, k, lane]
+                v[i, k, lane] += 0.5 * h * a[i, k, lane]
+                vt[i, k, lane] = v[i, k, lane] + 0.5 * h * a[i, k, lane]
     for lane in range(width):
         t_stage[lane] = t[lane] + h
-    accelerations(dyn, lanes.x, scratch.vt, t_stage, lanes.ctrl, scratch.f, scratch.a,
-                  scratch.tmp, width, dim)
-    for j in range(size):
-        vf[j] += 0.5 * h * af[j]
+    accelerations(dyn, x, vt, t_stage, lanes.ctrl, scratch.f, a, scratch.tmp, width, dim)
+    for i in range(n):
+        for k in range(dim):
+            for lane in range(width):
+                v[i, k, lane] += 0.5 * h * a[i, k, lane]
 
 
 # --- amplification on the linear test equation x'' = -k x - c x' ------------------------------
