@@ -170,11 +170,11 @@ def test_scratch_for_a_spring_graph_that_is_not_a_chain(rng):
     n = model.num_particles
     # the band of a graph of block bandwidth 4: d (b + 1) rows of n d; a chain stores none
     work, _ = new_work(1, n, 3, "implicit_euler", model.spring_ij)
-    assert work.scratch.implicit.band.shape == (1, 3 * 5, n * 3)
-    assert work.scratch.implicit.bandwidth == 4
+    assert work.implicit.band.shape == (1, 3 * 5, n * 3)
+    assert work.implicit.bandwidth == 4
     chain, _ = new_work(1, n, 3, "implicit_euler", model.spring_ij[:5])
-    assert chain.scratch.implicit.bandwidth == 1
-    assert new_work(1, n, 3, "rk4", model.spring_ij)[0].scratch.implicit.rhs.size == 0
+    assert chain.implicit.bandwidth == 1
+    assert new_work(1, n, 3, "rk4", model.spring_ij)[0].implicit.rhs.size == 0
     system = ParticleSystem(model, integrator="implicit_euler")  # allocates what it needs
     system.step(0.01, 10)
     assert np.all(np.isfinite(system.x))

@@ -116,14 +116,52 @@ class Scratch(NamedTuple):
 
 class Events(NamedTuple):
     """A block's workspace for stepping one of its systems again through located impacts
-    (:func:`locate_impacts`): a :class:`Lanes` and a :class:`Scratch` of one lane (its
-    ``implicit`` of zero size here: the block's own is used), and the restart state start_x,
-    start_v (n, d, 1)."""
+    (:func:`locate_impacts`): a :class:`Lanes` and a :class:`Scratch` of one lane (with the
+    block's own ``implicit``), and the restart state start_x, start_v (n, d, 1)."""
 
     lanes: Lanes
     scratch: Scratch
     start_x: np.ndarray
     start_v: np.ndarray
+
+
+# How a Work stores its blocks. Arrays of one shape are stacked into one array, so that an entry
+# point called from Python unboxes fewer arrays (each costs its caller time on every call); the
+# kernels see the named views of one block (block_lanes, block_scratch).
+LANES_STACKED = ("x", "v", "ctrl")
+SCRATCH_STACKED = ("f", "a", "x0", "v0", "xt", "vt", "acc_x", "acc_v", "v_start", "x_start")
+
+
+class LanesStore(NamedTuple):
+    """The :class:`Lanes` of every block: ``state`` (blocks, 3, n, d, W) x, v, ctrl stacked
+    (LANES_STACKED); t (blocks, W); contacts, impacts, fixes (blocks, W) int64."""
+
+    state: np.ndarray
+    t: np.ndarray
+    contacts: np.ndarray
+    impacts: np.ndarray
+    fixes: np.ndarray
+
+
+class ScratchStore(NamedTuple):
+    """The :class:`Scratch` of every block but its ``implicit``: ``stages`` (blocks, 10, n, d,
+    W), the (n, d, W) arrays of SCRATCH_STACKED stacked; t_stage, tmp, held, holds with a
+    leading block axis."""
+
+    stages: np.ndarray
+    t_stage: np.ndarray
+    tmp: np.ndarray
+    held: np.ndarray
+    holds: np.ndarray
+
+
+class EventsStore(NamedTuple):
+    """The :class:`Events` of every block: its lanes and scratch (of one lane), and ``start``
+    (blocks, 2, n, d, 1), start_x and start_v stacked."""
+
+    lanes: LanesStore
+    scratch: ScratchStore
+    start: np.ndarray
 
 
 def _sliced(bundle, index):
@@ -134,14 +172,17 @@ def _sliced(bundle, index):
 
 
 class Work(NamedTuple):
-    """Workspace of a batch, allocated once (:func:`new_work`): a :class:`Lanes`, a
-    :class:`Scratch` and an :class:`Events` per block, each array with a leading block axis. A
-    call steps the blocks of its workspace: block b of ``work`` is block ``first_block + b`` of
-    the batch (:meth:`split` cuts the workspace into parts for threads)."""
+    """Workspace of a batch, allocated once (:func:`new_work`): the :class:`Lanes`, the
+    :class:`Scratch` (its implicit-solve workspace apart, ``implicit``) and the :class:`Events`
+    of every block, each array with a leading block axis (:class:`LanesStore`,
+    :class:`ScratchStore`, :class:`EventsStore`). A call steps the blocks of its workspace:
+    block b of ``work`` is block ``first_block + b`` of the batch (:meth:`split` cuts the
+    workspace into parts for threads)."""
 
-    lanes: Lanes
-    scratch: Scratch
-    events: Events
+    lanes: LanesStore
+    scratch: ScratchStore
+    implicit: ImplicitScratch
+    events: EventsStore
     first_block: int
 
     @property
@@ -150,14 +191,15 @@ class Work(NamedTuple):
 
     def block_scratch(self, b: int) -> Scratch:
         """The :class:`Scratch` of block ``b`` (views), for inspection from Python."""
-        return _sliced(self.scratch, b)
+        s = _sliced(self.scratch, b)
+        return Scratch(*s.stages, s.t_stage, s.tmp, s.held, s.holds, _sliced(self.implicit, b))
 
     def split(self, parts: int) -> list[Work]:
         """The workspace cut into up to ``parts`` contiguous runs of blocks (views)."""
         n = self.num_blocks
         edges = sorted({round(n * k / parts) for k in range(parts + 1)})
-        return [Work(_sliced(self.lanes, slice(lo, hi)), _sliced(self.scratch, slice(lo, hi)),
-                     _sliced(self.events, slice(lo, hi)), self.first_block + lo)
+        return [Work(*[_sliced(bundle, slice(lo, hi)) for bundle in self[:4]],
+                     self.first_block + lo)
                 for lo, hi in zip(edges[:-1], edges[1:], strict=False)]
 
 
@@ -180,16 +222,15 @@ def aligned_zeros(shape: tuple[int, ...]) -> np.ndarray:
 
 
 def _new_lanes_and_scratch(blocks: int, num_particles: int, dim: int, width: int,
-                           num_walls: int, implicit: ImplicitScratch) -> tuple[Lanes, Scratch]:
-    block = (blocks, num_particles, dim, width)
-    lanes = Lanes(aligned_zeros(block), aligned_zeros(block), aligned_zeros(block),
-                  aligned_zeros((blocks, width)),
-                  *[np.zeros((blocks, width), dtype=np.int64) for _ in range(3)])
-    scratch = Scratch(*[aligned_zeros(block) for _ in range(10)], aligned_zeros((blocks, width)),
-                      aligned_zeros((blocks, 3, width)),
-                      aligned_zeros((blocks, num_walls, num_particles, width)),
-                      np.zeros((blocks, 1 + num_walls * num_particles), dtype=np.int64),
-                      implicit)
+                           num_walls: int) -> tuple[LanesStore, ScratchStore]:
+    block = (num_particles, dim, width)  # each stacked array starts a multiple of 64 bytes on
+    lanes = LanesStore(aligned_zeros((blocks, len(LANES_STACKED), *block)),
+                       aligned_zeros((blocks, width)),
+                       *[np.zeros((blocks, width), dtype=np.int64) for _ in range(3)])
+    scratch = ScratchStore(aligned_zeros((blocks, len(SCRATCH_STACKED), *block)),
+                           aligned_zeros((blocks, width)), aligned_zeros((blocks, 3, width)),
+                           aligned_zeros((blocks, num_walls, num_particles, width)),
+                           np.zeros((blocks, 1 + num_walls * num_particles), dtype=np.int64))
     return lanes, scratch
 
 
@@ -204,29 +245,30 @@ def new_work(num_envs: int, num_particles: int, dim: int, integrator: str,
         implicit = new_implicit_scratch(blocks, num_particles, dim, spring_bandwidth(spring_ij))
     else:  # of zero size: the same type for every integrator
         implicit = new_implicit_scratch(blocks, 0, dim, 0)
-    lanes, scratch = _new_lanes_and_scratch(blocks, num_particles, dim, width, num_walls,
-                                            implicit)
-    one_lanes, one_scratch = _new_lanes_and_scratch(blocks, num_particles, dim, 1, num_walls,
-                                                    new_implicit_scratch(blocks, 0, dim, 0))
-    start = (blocks, num_particles, dim, 1)
-    events = Events(one_lanes, one_scratch, aligned_zeros(start), aligned_zeros(start))
-    return Work(lanes, scratch, events, 0), width
+    lanes, scratch = _new_lanes_and_scratch(blocks, num_particles, dim, width, num_walls)
+    one_lanes, one_scratch = _new_lanes_and_scratch(blocks, num_particles, dim, 1, num_walls)
+    events = EventsStore(one_lanes, one_scratch,
+                         aligned_zeros((blocks, 2, num_particles, dim, 1)))
+    return Work(lanes, scratch, implicit, events, 0), width
 
 
 @kernel(inline="always", **LANE_FLAGS)
 def block_lanes(lanes, b):
-    """The :class:`Lanes` of block ``b``."""
+    """The :class:`Lanes` of block ``b`` of a :class:`LanesStore`."""
     s = lanes
-    return Lanes(s.x[b], s.v[b], s.ctrl[b], s.t[b], s.contacts[b], s.impacts[b], s.fixes[b])
+    state = s.state[b]
+    return Lanes(state[0], state[1], state[2], s.t[b], s.contacts[b], s.impacts[b],
+                 s.fixes[b])
 
 
 @kernel(inline="always", **LANE_FLAGS)
 def block_scratch(scratch, b, implicit):
-    """The :class:`Scratch` of block ``b``, with the implicit-solve workspace ``implicit``."""
+    """The :class:`Scratch` of block ``b`` of a :class:`ScratchStore`, with the implicit-solve
+    workspace ``implicit``."""
     s = scratch
-    return Scratch(s.f[b], s.a[b], s.x0[b], s.v0[b], s.xt[b], s.vt[b], s.acc_x[b],
-                   s.acc_v[b], s.v_start[b], s.x_start[b], s.t_stage[b], s.tmp[b], s.held[b],
-                   s.holds[b], implicit)
+    st = s.stages[b]
+    return Scratch(st[0], st[1], st[2], st[3], st[4], st[5], st[6], st[7], st[8], st[9],
+                   s.t_stage[b], s.tmp[b], s.held[b], s.holds[b], implicit)
 
 
 @kernel(inline="always", **LANE_FLAGS)
@@ -510,17 +552,19 @@ def advance_block(model, state, stepping, work, block, method, width, dim):
         contacts[lane] = 0
         impacts[lane] = 0
         fixes[lane] = 0
-    scratch = block_scratch(work.scratch, block, block_implicit(work.scratch.implicit, block))
+    scratch = block_scratch(work.scratch, block, block_implicit(work.implicit, block))
     # one system stepped alone through its impacts uses the block's implicit-solve workspace
+    start = work.events.start[block]
     events = Events(block_lanes(work.events.lanes, block),
                     block_scratch(work.events.scratch, block, scratch.implicit),
-                    work.events.start_x[block], work.events.start_v[block])
+                    start[0], start[1])
     if width == 1:  # one system steps in place
         bx = x[first].reshape((n, dim, 1))
         bv = v[first].reshape((n, dim, 1))
         bc = ctrl[first].reshape((n, dim, 1))
     else:
-        bx, bv, bc = blk.x[block], blk.v[block], blk.ctrl[block]
+        block_state = blk.state[block]
+        bx, bv, bc = block_state[0], block_state[1], block_state[2]
         for lane in range(width):
             e = first + min(lane, count - 1)
             for i in range(n):
