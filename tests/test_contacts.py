@@ -209,3 +209,27 @@ def test_implicit_euler_with_stiff_springs_between_walls(stiffness):
             obs, info = env.reset()
             budget = info["energy"]
     assert impacts > 100 and resting > 1000  # it did bounce and lie on the walls
+
+
+@pytest.mark.parametrize(("rest_speed", "impacts"), [(REST_SPEED, 0), (0.5, 8)])
+def test_env_rest_speed_decides_between_bounce_and_rest(rest_speed, impacts):
+    """The straight chain of ChainReach-v0 (4 particles, springs at rest length) dropped from 3 cm
+    with no push lands at about 0.76 m/s (sqrt(2 g h), a little less with drag). At the default
+    rest speed (1 m/s) every particle stops on the floor at once; at 0.5 m/s each one bounces
+    (k_r = 0.8: up at about 0.6 m/s, back at about 0.59) and stops at its second landing (0.47
+    m/s): 2 impacts per particle. ``info`` counts the impacts apart from the resting contacts."""
+    env = gym.make("particle_gym/ChainReach-v0", rest_speed=rest_speed)
+    env.reset(seed=0)
+    x, _ = env.unwrapped.get_state()
+    x[:, 0] = np.arange(4) * 0.2 - 0.3
+    x[:, 1] = 0.03
+    env.unwrapped.set_state(x, np.zeros_like(x))
+    counted = resting = 0
+    for _ in range(20):  # 1 s
+        _, _, _, _, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+        counted += info["n_impacts"]
+        resting += info["n_resting"]
+    assert counted == impacts
+    assert resting > 0
+    y, vy = env.unwrapped.get_state()[0][:, 1], env.unwrapped.get_state()[1][:, 1]
+    assert np.all(np.abs(y) <= 1e-9) and np.all(np.abs(vy) <= 1e-6)  # lying on the floor

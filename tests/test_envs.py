@@ -321,6 +321,7 @@ def _common_bad_kwargs():
         ("gravity", nan, None),
         ("drag", -0.05, None),
         ("restitution", 1.5, None), ("restitution", -0.1, None),
+        ("rest_speed", -0.5, None), ("rest_speed", nan, None),
         # the default chain is 3 x 0.2 = 0.6 m long: it cannot lie straight in a 0.5 m box
         ("box_size", (0.5, 2.0), "0.5"),
         ("box_size", (2.0, -1.0), None), ("box_size", (2.0,), None), ("box_size", "big", None),
@@ -377,7 +378,8 @@ def test_unknown_argument_raises_value_error_naming_it(env_id):
 
 
 BOUNDARY_KWARGS = [
-    {"n_particles": 2}, {"restitution": 0.0}, {"restitution": 1.0}, {"spring_stiffness": 0.0},
+    {"n_particles": 2}, {"restitution": 0.0}, {"restitution": 1.0}, {"rest_speed": 0.0},
+    {"spring_stiffness": 0.0},
     {"spring_damping": 0.0}, {"gravity": 0.0}, {"drag": 0.0}, {"max_force": 0.0},
     {"reset_noise_scale": 0.0}, {"substeps": 1}, {"integrator": "euler"},
     {"integrator": "semi_implicit_euler"}, {"integrator": "midpoint"}, {"integrator": "verlet"},

@@ -16,6 +16,7 @@ import numpy as np
 
 from particle_gym.envs.params import InvalidArgumentError, Params, arg, real
 from particle_gym.physics import Model, ModelBuilder
+from particle_gym.physics.collisions import REST_SPEED
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,6 +130,9 @@ class ChainSceneParams(Params):
                       high=1e3)
     restitution: float = arg(0.8, "-", "coefficient of restitution k_r of the walls", low=0.0,
                              high=1.0)
+    rest_speed: float = arg(REST_SPEED, "m/s", "arrival speed at or below which a particle stops "
+                            "on a wall and rests there instead of bouncing (0: every arrival "
+                            "bounces)", low=0.0, high=1000.0)
     actuated: str = arg("all", "-", "\"all\" particles pushed, or \"head\" (particle 0 only)",
                         choices=("all", "head"), type_name="str")
     box_size: float | tuple = arg(2.0, "m", "box extent per axis (w, h) or (w, h, D); one "
@@ -170,6 +174,7 @@ def chain_scene(params: ChainSceneParams, extra=None, name: str = "chain") -> Sc
     if p.drag > 0:
         b.add_drag(p.drag)
     b.add_box(lower, upper, p.restitution)
+    b.set_rest_speed(p.rest_speed)
     if extra is not None:
         extra(b)
     scene = Scene.from_model(b.finalize(), lower, upper, p.actuated,

@@ -87,7 +87,7 @@ class ChainReach(ChainTask):
     substeps: ``n_impacts`` impacts plus ``n_resting`` resting contacts, see below) and
     ``diverged``.
 
-    An *impact* is a particle reaching a wall faster than the walls' rest speed (1 m/s): it
+    An *impact* is a particle reaching a wall faster than the walls' ``rest_speed`` (1 m/s): it
     bounces, V' = V_T - k_r V_N, at the located time of the impact. A *resting contact* is a
     particle the wall holds: one that arrived slower stays on the plane while the forces press
     it onto it (it slides freely: there is no friction) and leaves when they pull it off
