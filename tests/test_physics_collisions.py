@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
+from particle_gym.physics.collisions import MAX_EVENTS_PER_SUBSTEP, TOUCH
 
 INTEGRATOR_NAMES = list(INTEGRATORS)
 TOL = dict(rtol=1e-12, atol=1e-12)
@@ -244,3 +245,26 @@ def test_a_dropped_ball_makes_impacts_then_resting_contacts(method):
         assert system.contacts[0] == 500
         assert system.fixes[0] == 0
         assert system.x[0, 0, 1] == 0.0 and system.v[0, 0, 1] == 0.0
+
+
+@pytest.mark.parametrize("method", INTEGRATOR_NAMES)
+def test_the_event_cap_hands_over_to_the_last_line_of_defence(method):
+    """A particle at 100 m/s between two elastic walls 1 mm apart crosses one about 100 times in
+    a 1 ms substep. The first MAX_EVENTS_PER_SUBSTEP impacts are located; then the rest of the
+    substep is stepped through, the particle ends behind a wall, and the last line of defence
+    puts it back on the plane with its bounce (one more impact) and counts a fix. It ends
+    between the walls (to round-off: at most TOUCH behind one, the model's "on the plane"), and
+    the walls gave it no energy."""
+    b = ModelBuilder(dim=2)
+    b.set_rest_speed(0.0)
+    b.add_particle([0.0, 0.0005], mass=1.0, velocity=[0.0, 100.0])
+    b.add_wall([0.0, 0.0], [0.0, 1.0], restitution=1.0)
+    b.add_wall([0.0, 0.001], [0.0, -1.0], restitution=1.0)
+    system = ParticleSystem(b.finalize(), num_envs=1, integrator=method)
+    system.x[0] = [0.0, 0.0005]
+    system.v[0] = [0.0, 100.0]
+    system.step(1e-3, 1)
+    assert system.fixes[0] == 1
+    assert system.impacts[0] == MAX_EVENTS_PER_SUBSTEP + 1
+    assert -TOUCH <= system.x[0, 0, 1] <= 0.001 + TOUCH
+    assert np.linalg.norm(system.v[0, 0]) <= 100.0
