@@ -229,7 +229,34 @@ def test_env_rest_speed_decides_between_bounce_and_rest(rest_speed, impacts):
         _, _, _, _, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
         counted += info["n_impacts"]
         resting += info["n_resting"]
+        assert info["n_fixes"] == 0
     assert counted == impacts
     assert resting > 0
     y, vy = env.unwrapped.get_state()[0][:, 1], env.unwrapped.get_state()[1][:, 1]
     assert np.all(np.abs(y) <= 1e-9) and np.all(np.abs(vy) <= 1e-6)  # lying on the floor
+
+
+def test_env_info_counts_the_last_line_of_defence():
+    """A box 1 mm high, elastic walls, every arrival a bounce (rest_speed 0), the chain moving
+    up at 10 m/s: about 60 crossings per particle in each 6.25 ms substep, beyond the cap of
+    located impacts. ``info["n_fixes"]`` reports what the last line of defence then did, the
+    same count as ``ParticleSystem.step`` on the same model and state (the same physics,
+    bitwise); no particle is left outside the box."""
+    env = gym.make("particle_gym/ChainReach-v0", box_size=(2.0, 0.001), rest_speed=0.0,
+                   restitution=1.0, gravity=0.0, drag=0.0)
+    env.reset(seed=0)
+    x, v = env.unwrapped.get_state()
+    x[:, 1] = 0.0005
+    v[:] = 0.0
+    v[:, 1] = 10.0
+    env.unwrapped.set_state(x, v)
+    batch = env.unwrapped.batch
+    alone = ParticleSystem(batch.system.model, 1, batch.system.integrator)
+    alone.x[0], alone.v[0], alone.t[0] = x, v, batch.system.t[0]
+    _, _, _, _, info = env.step(np.zeros(env.action_space.shape, dtype=np.float32))
+    alone.step(batch.h, batch.substeps)
+    assert info["n_fixes"] > 0 and not info["diverged"]
+    assert (info["n_fixes"], info["n_impacts"]) == (alone.fixes[0], alone.impacts[0])
+    assert np.array_equal(batch.system.x[0], alone.x[0])
+    y = batch.system.x[0, :, 1]
+    assert np.all((y >= -TOUCH) & (y <= 0.001 + TOUCH))

@@ -534,7 +534,7 @@ def test_every_step_info_has_energy_contacts_diverged_and_reward_terms(env_id):
     for _ in range(100):
         obs, reward, terminated, truncated, info = env.step(
             rng.uniform(-1, 1, env.action_space.shape))
-        for key in ("energy", "n_contacts", "n_impacts", "n_resting", "diverged"):
+        for key in ("energy", "n_contacts", "n_impacts", "n_resting", "n_fixes", "diverged"):
             assert key in info, key
         assert isinstance(info["n_contacts"], (int, np.integer)) and info["n_contacts"] >= 0
         assert isinstance(info["diverged"], (bool, np.bool_)) and not info["diverged"]

@@ -50,7 +50,7 @@ def test_own_task_has_its_documented_arguments_and_info():
     env.reset(seed=0)
     *_, info = env.step(np.ones(env.action_space.shape))
     assert set(info) == {"height", "is_success", "energy", "n_contacts", "n_impacts", "n_resting",
-                         "diverged"}
+                         "n_fixes", "diverged"}
     envs = gym.make_vec("examples/Lift-v0", num_envs=3)
     envs.reset(seed=0)
     *_, infos = envs.step(np.ones(envs.action_space.shape))

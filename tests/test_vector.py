@@ -323,7 +323,7 @@ def test_infos_are_in_vector_form_with_the_single_env_keys(env_id):
         for key in one:
             assert vec_info[f"_{key}"].all()
             assert np.asarray(vec_info[key]).shape == (4,)
-    for key in ("energy", "n_contacts", "n_impacts", "n_resting", "diverged"):
+    for key in ("energy", "n_contacts", "n_impacts", "n_resting", "n_fixes", "diverged"):
         assert key in info
 
 

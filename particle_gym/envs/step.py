@@ -66,7 +66,9 @@ class StepBuffers(NamedTuple):
         x_before, v_before: (num_envs, n, d) the state at the step's start (for the rollback).
         contacts: (num_envs,) int64 wall contacts of the step (output).
         impacts: (num_envs,) int64 those of the contacts that were impacts; the others were
-            resting contacts (``physics.collisions.collide``) (output).
+            resting contacts (``physics/collisions.py``) (output).
+        fixes: (num_envs,) int64 particles the walls' last line of defence moved back from
+            behind a wall during the step (0 unless the event cap was reached) (output).
         diverged: (num_envs,) bool (output).
         energy: (num_envs, 3) J kinetic, field potential, spring potential (output).
         energy_budget: (num_envs,) J, carried from step to step.
@@ -78,6 +80,7 @@ class StepBuffers(NamedTuple):
     v_before: np.ndarray
     contacts: np.ndarray
     impacts: np.ndarray
+    fixes: np.ndarray
     diverged: np.ndarray
     energy: np.ndarray
     energy_budget: np.ndarray
@@ -86,8 +89,9 @@ class StepBuffers(NamedTuple):
 def new_buffers(num_envs: int, num_particles: int, dim: int, action_dim: int) -> StepBuffers:
     shape = (num_envs, num_particles, dim)
     return StepBuffers(np.zeros((num_envs, action_dim)), np.zeros((num_envs, action_dim)),
-                       np.zeros(shape), np.zeros(shape), np.zeros(num_envs, dtype=np.int64),
-                       np.zeros(num_envs, dtype=np.int64), np.zeros(num_envs, dtype=np.bool_),
+                       np.zeros(shape), np.zeros(shape),
+                       *[np.zeros(num_envs, dtype=np.int64) for _ in range(3)],
+                       np.zeros(num_envs, dtype=np.bool_),
                        np.zeros((num_envs, 3)), np.zeros(num_envs))
 
 
@@ -177,6 +181,7 @@ def env_step(model, state, config, buffers, work, method, width, dim):
             t_end = work.lanes.t[block, e - first]
             buffers.contacts[e] = work.lanes.contacts[block, e - first]
             buffers.impacts[e] = work.lanes.impacts[block, e - first]
+            buffers.fixes[e] = work.lanes.fixes[block, e - first]
             healthy = guard(model, state, config, buffers, e, t_end)
             if healthy:
                 state.t[e] = t_end
@@ -192,6 +197,7 @@ def env_step(model, state, config, buffers, work, method, width, dim):
                         v[e, i, k] = buffers.v_before[e, i, k]
                 buffers.contacts[e] = 0  # the rolled-back step had no contacts
                 buffers.impacts[e] = 0
+                buffers.fixes[e] = 0
                 energy(model, x[e], v[e], buffers.energy[e])
             buffers.diverged[e] = not healthy
     return True

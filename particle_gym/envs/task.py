@@ -40,7 +40,8 @@ from particle_gym.physics.jit import LANE_FLAGS, kernel
 # ``terminated`` and ``is_success`` (info dicts list them first).
 LEADING_OUTPUTS = (("reward", np.float64), ("terminated", np.bool_))
 COMMON_INFO = (("is_success", np.bool_), ("energy", np.float64), ("n_contacts", np.int64),
-               ("n_impacts", np.int64), ("n_resting", np.int64), ("diverged", np.bool_))
+               ("n_impacts", np.int64), ("n_resting", np.int64), ("n_fixes", np.int64),
+               ("diverged", np.bool_))
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,7 @@ class Task:
     def output_dtype(cls) -> np.dtype:
         """The structured dtype of one env's step results: reward, terminated, the task's
         ``info`` entries, then is_success, energy (J), n_contacts, n_impacts, n_resting,
-        diverged."""
+        n_fixes, diverged."""
         return np.dtype([*LEADING_OUTPUTS, *cls.info, *COMMON_INFO])
 
     @classmethod
@@ -232,13 +233,15 @@ def control_cost(e, action, weight) -> float:
 @kernel(**LANE_FLAGS)
 def record_common(e, step, out, success) -> None:
     """The entries every task reports: is_success, energy (J), n_contacts = n_impacts +
-    n_resting (the wall contacts of the step: impacts and resting contacts), diverged."""
+    n_resting (the wall contacts of the step: impacts and resting contacts), n_fixes (the
+    walls' last line of defence), diverged."""
     row = out[e]
     row.is_success = success
     row.energy = step.energy[e, 0] + step.energy[e, 1] + step.energy[e, 2]
     row.n_contacts = step.contacts[e]
     row.n_impacts = step.impacts[e]
     row.n_resting = step.contacts[e] - step.impacts[e]
+    row.n_fixes = step.fixes[e]
     row.diverged = step.diverged[e]
 
 

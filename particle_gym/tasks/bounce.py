@@ -80,7 +80,7 @@ class ChainBounce(ChainTask):
     ``reward_ctrl = -ctrl_cost_weight * sum(action**2)``. ``info`` holds ``height``,
     ``apex_height``, ``reward_height``, ``reward_ctrl``, ``is_success`` (the centre of mass has
     reached ``target_height`` at least once this episode), ``energy``, ``n_contacts``,
-    ``n_impacts``, ``n_resting``, ``diverged`` (as in ChainReach).
+    ``n_impacts``, ``n_resting``, ``n_fixes``, ``diverged`` (as in ChainReach).
 
     ## Starting State
 

@@ -93,7 +93,7 @@ class ChainHold(ChainTask):
     and ``reward_ctrl = -ctrl_cost_weight * sum(action**2)``. ``info`` holds ``distance``,
     ``reward_distance``, ``reward_ctrl``, ``wind`` (the wind force along x, N), ``is_success``
     (the tail is within ``success_radius`` of the target now), ``energy``, ``n_contacts``,
-    ``n_impacts``, ``n_resting``, ``diverged`` (as in ChainReach).
+    ``n_impacts``, ``n_resting``, ``n_fixes``, ``diverged`` (as in ChainReach).
 
     ## Starting State
 

@@ -84,8 +84,8 @@ class ChainReach(ChainTask):
     ``info`` holds ``distance``, ``reward_distance``, ``reward_ctrl``, ``is_success``
     (distance < ``success_radius``), and, for every task, ``energy`` (J: kinetic +
     gravitational + spring), ``n_contacts`` (wall contacts during the step, summed over
-    substeps: ``n_impacts`` impacts plus ``n_resting`` resting contacts, see below) and
-    ``diverged``.
+    substeps: ``n_impacts`` impacts plus ``n_resting`` resting contacts, see below),
+    ``n_fixes`` and ``diverged``.
 
     An *impact* is a particle reaching a wall faster than the walls' ``rest_speed`` (1 m/s): it
     bounces, V' = V_T - k_r V_N, at the located time of the impact. A *resting contact* is a
@@ -93,6 +93,9 @@ class ChainReach(ChainTask):
     it onto it (it slides freely: there is no friction) and leaves when they pull it off
     (``physics/collisions.py``). Each held particle counts one resting contact per substep, so a
     chain lying still on the floor makes only resting contacts, one per particle per substep.
+    ``n_fixes`` counts the particles the walls' last line of defence moved back from behind a
+    wall: it stays 0 unless a substep had more impacts than the kernels locate
+    (``MAX_EVENTS_PER_SUBSTEP``), when the rest of that substep is stepped through.
 
     ## Starting State
 

@@ -29,9 +29,10 @@ SNAPSHOT_ROWS = 2  # envs of a batch whose snapshots are kept
 PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden.npz")
 ENV_IDS = ("particle_gym/ChainReach-v0", "particle_gym/ChainBounce-v0")
 # info entries added after the recording, left out of the digests: they split n_contacts (which
-# the digests cover) into impacts and resting contacts; tests/test_physics_collisions.py and
-# tests/test_faults.py check them
-NEWER_INFO = frozenset({"n_impacts", "n_resting"})
+# the digests cover) into impacts and resting contacts, and count the last line of defence's
+# fixes; tests/test_physics_collisions.py, tests/test_faults.py and tests/test_contacts.py check
+# them
+NEWER_INFO = frozenset({"n_impacts", "n_resting", "n_fixes"})
 VECTOR_ENVS = 70  # one full block of lanes and a padded one
 
 
