@@ -94,8 +94,9 @@ class ChainReach(ChainTask):
     (``physics/collisions.py``). Each held particle counts one resting contact per substep, so a
     chain lying still on the floor makes only resting contacts, one per particle per substep.
     ``n_fixes`` counts the particles the walls' last line of defence moved back from behind a
-    wall: it stays 0 unless a substep had more impacts than the kernels locate
-    (``MAX_EVENTS_PER_SUBSTEP``), when the rest of that substep is stepped through.
+    wall, where an impact could not be located exactly: past the cap of located impacts per
+    substep (``MAX_EVENTS_PER_SUBSTEP``), or where the located time could not be polished (rare:
+    implicit Euler on springs of 1e5 N/m and stiffer, at 1 substep per action).
 
     ## Starting State
 
