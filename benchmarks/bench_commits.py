@@ -32,9 +32,14 @@ def number(cell: str) -> float | None:
         return None
 
 
+# numeric columns that name a case (a row of the table), not a measurement
+KEY_COLUMNS = frozenset({"num_envs", "substeps"})
+
+
 def table_cells(output: str) -> dict[tuple[str, str], float]:
     """(row key, column) -> value of every numeric cell of every markdown table in ``output``;
-    a row's key is its non-numeric leading cells joined by ' / '."""
+    a row's key is its leading cells that are not numbers or are in a KEY_COLUMNS column, joined
+    by ' / '."""
     cells, header = {}, None
     for line in output.splitlines():
         if not line.startswith("|"):
@@ -46,10 +51,14 @@ def table_cells(output: str) -> dict[tuple[str, str], float]:
             continue
         if set(line) <= set("|- "):
             continue
-        key = " / ".join(p for p in parts[:2] if number(p) is None or p.isdigit())
-        for column, value in zip(header, parts, strict=False):
+        leading = 0
+        while leading < len(parts) and (number(parts[leading]) is None
+                                        or header[leading] in KEY_COLUMNS):
+            leading += 1
+        key = " / ".join(parts[:leading])
+        for column, value in zip(header[leading:], parts[leading:], strict=False):
             x = number(value)
-            if x is not None and value not in key.split(" / "):
+            if x is not None:
                 cells[(key, column)] = x
     return cells
 
