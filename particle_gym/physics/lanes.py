@@ -223,7 +223,9 @@ def aligned_zeros(shape: tuple[int, ...]) -> np.ndarray:
 
 def _new_lanes_and_scratch(blocks: int, num_particles: int, dim: int, width: int,
                            num_walls: int) -> tuple[LanesStore, ScratchStore]:
-    block = (num_particles, dim, width)  # each stacked array starts a multiple of 64 bytes on
+    # at W = LANE_WIDTH an (n, d, W) slice is a whole number of cache lines, so every stacked
+    # array starts on one, as the stack does
+    block = (num_particles, dim, width)
     lanes = LanesStore(aligned_zeros((blocks, len(LANES_STACKED), *block)),
                        aligned_zeros((blocks, width)),
                        *[np.zeros((blocks, width), dtype=np.int64) for _ in range(3)])
