@@ -344,6 +344,8 @@ TASK_BAD_KWARGS = {
         ("target_height", 0.0, None), ("target_height", 2.5, None),
         ("start_height", -0.1, None), ("start_height", 2.5, None),
         ("ctrl_cost_weight", -1.0, None)],
+    # a gust period (the start time is drawn over one) must be finite: not 1e-300 Hz
+    "particle_gym/ChainHold-v0": [("wind_frequency", 0.0, None), ("wind_frequency", 1e-300, None)],
 }
 
 BAD_KWARG_CASES = [(env_id, *case) for env_id in ENV_IDS

@@ -25,8 +25,8 @@ from particle_gym.physics.jit import LANE_FLAGS, kernel
 class WindyChainParams(ChainSceneParams):
     wind_force: float = arg(0.6, "N", "amplitude of the gusts on every particle, along x",
                             low=0.0, high=100.0)
-    wind_frequency: float = arg(0.4, "Hz", "frequency of the gusts", low=0.0, high=10.0,
-                                low_open=True)
+    # at least one gust per 1000 s: the start time is drawn over a period, which must be finite
+    wind_frequency: float = arg(0.4, "Hz", "frequency of the gusts", low=1e-3, high=10.0)
 
 
 def windy_chain_scene(params: WindyChainParams) -> Scene:
