@@ -68,6 +68,7 @@ from particle_gym.physics.collisions import (
     HOLD_SPEED,
     MAX_COLLISION_PASSES,
     MAX_EVENTS_PER_SUBSTEP,
+    MAX_POLISH_ITERATIONS,
     MAX_RELOCATIONS,
     POLISH_ITERATIONS,
     POLISH_TOLERANCE,
@@ -360,25 +361,34 @@ class NumpySystem:
     def polish_crossing(self, x0, v0, t_at, ctrl, held, pi, pw, s, span):
         """(s, d, v_n, x, v, a), as ``physics.lanes.polish_crossing``: the time s in [0, span]
         at which particle pi meets wall pw on the state integrated from (x0, v0) by s (one
-        Newton step, then secant steps; at most POLISH_ITERATIONS integrations, until
-        |d| <= POLISH_TOLERANCE), and the state there."""
+        Newton step, then secant steps, kept inside the crossing's bracket or else bisecting
+        it; until |d| <= POLISH_TOLERANCE: POLISH_ITERATIONS integrations at most, or
+        MAX_POLISH_ITERATIONS while |d| > TOUCH), and the
+        state there."""
         nrm, pnt = self.wall_normal[pw], self.wall_point[pw]
         s_before = 0.0
         depth_before = 0.0
-        for polish in range(POLISH_ITERATIONS):
+        lo, hi = 0.0, span  # the bracket of the crossing: d(lo) >= 0, d(hi) < 0
+        for polish in range(MAX_POLISH_ITERATIONS):
             x, v, a = self.integrate(x0, v0, t_at, ctrl, s, held)
             depth = 0.0
             vn = 0.0
             for k in range(x.shape[-1]):
                 depth += (x[0, pi, k] - pnt[k]) * nrm[k]
                 vn += v[0, pi, k] * nrm[k]
-            if abs(depth) <= POLISH_TOLERANCE or polish == POLISH_ITERATIONS - 1:
+            if (abs(depth) <= POLISH_TOLERANCE or polish == MAX_POLISH_ITERATIONS - 1
+                    or (polish >= POLISH_ITERATIONS - 1 and abs(depth) <= TOUCH)):
                 break
+            if depth > 0.0:
+                lo = max(lo, s)
+            else:
+                hi = min(hi, s)
             slope = vn if polish == 0 else (depth - depth_before) / (s - s_before)
-            if not slope < 0.0:
-                break
             s_before, depth_before = s, depth
-            s = min(max(s - depth / slope, 0.0), span)
+            if slope < 0.0 and lo < s - depth / slope < hi:  # Newton / secant inside the bracket
+                s = s - depth / slope
+            else:
+                s = 0.5 * (lo + hi)
             if s == s_before:
                 break
         return s, depth, vn, x, v, a
@@ -448,15 +458,23 @@ class NumpySystem:
         (h C_s + h^2 K_s) and h^2 df/dx v0 = -h^2 D (K_s (v_a - v_b)).
 
         With held pairs (a chain's matrix only) the step is solved free first; each held
-        particle the free solution moves into its wall, (v0 + dv_free) . N < 0, then has its
-        block row and column projected with S = I - N N^T and N N^T added to its diagonal
-        block, rhs_i <- S rhs_i, and the system is solved again (its dv stays in the plane).
+        particle the solution moves into its wall, (v0 + dv) . N < 0, then has its block row
+        and column projected with S = I - N N^T and N N^T added to its diagonal block,
+        rhs_i <- S rhs_i, and the system is solved again (its dv stays in the plane), until the
+        solution moves no other held particle in (the set of filtered pairs only grows).
         """
         a_mat, rhs = self.implicit_system(x, v, t, ctrl, h)
+        dv = self.solve(a_mat, rhs)
         if self.chain and held is not None and held.any():
-            free_dv = self.solve(a_mat, rhs)
-            a_mat, rhs = self.constrain_to_walls(a_mat, rhs, v, free_dv, held)
-        v = v + self.solve(a_mat, rhs)
+            filtered = np.zeros(held.shape, dtype=bool)  # (n_walls, num_envs, n)
+            for _ in range(held.size):
+                added = np.stack([(held[w] != 0.0) & (self.along(v + dv, w) < 0.0)
+                                  & ~filtered[w] for w in range(self.num_walls)])
+                if not added.any():
+                    break
+                filtered |= added
+                dv = self.solve(*self.constrain_to_walls(a_mat, rhs, filtered))
+        v = v + dv
         return x + h * v, v
 
     def implicit_system(self, x, v, t, ctrl, h):
@@ -494,13 +512,12 @@ class NumpySystem:
         return np.linalg.solve(a_mat.reshape(num_envs, n * d, n * d),
                                rhs.reshape(num_envs, n * d, 1)).reshape(num_envs, n, d)
 
-    def constrain_to_walls(self, a_mat, rhs, v0, free_dv, held):
-        """Baraff & Witkin's filtering of the held particles that ``free_dv`` moves into their
-        wall (see :meth:`implicit_euler`), pair by pair, walls in turn."""
+    def constrain_to_walls(self, a_mat, rhs, filtered):
+        """Baraff & Witkin's filtering of the pairs marked in ``filtered`` (n_walls, num_envs,
+        n) (see :meth:`implicit_euler`), pair by pair, walls in turn."""
         a_mat, rhs = a_mat.copy(), rhs.copy()
         for w, nrm in enumerate(self.wall_normal):
-            inward = self.along(v0 + free_dv, w)  # (num_envs, n)
-            on = (held[w] != 0.0) & (inward < 0.0)
+            on = filtered[w]  # (num_envs, n)
             for i in np.flatnonzero(on.any(axis=0)):
                 m = on[:, i].astype(float)  # (num_envs,) 1.0 where filtered
                 row = np.einsum("r,erjc->ejc", nrm, a_mat[:, i])  # N^T (block row i)

@@ -68,8 +68,8 @@ class StepBuffers(NamedTuple):
         impacts: (num_envs,) int64 those of the contacts that were impacts; the others were
             resting contacts (``physics/collisions.py``) (output).
         fixes: (num_envs,) int64 particles the walls' last line of defence moved back from
-            behind a wall during the step (0 unless an impact could not be located exactly, see
-            ``physics/collisions.py``) (output).
+            behind a wall during the step (0 unless a substep reached the cap of located
+            impacts, ``physics/collisions.py``) (output).
         diverged: (num_envs,) bool (output).
         energy: (num_envs, 3) J kinetic, field potential, spring potential (output).
         energy_budget: (num_envs,) J, carried from step to step.

@@ -58,8 +58,11 @@ REST_SPEED = 1.0
 MAX_EVENTS_PER_SUBSTEP = 16
 # a located impact is given up for an earlier crossing found behind it at most this often
 MAX_RELOCATIONS = 8
-# steps polishing a located impact time (each one integration), and the depth (m) that ends them
+# steps polishing a located impact time (each one integration), and the depth (m) that ends them;
+# past POLISH_ITERATIONS the polish goes on only while the depth is more than TOUCH off, up to
+# MAX_POLISH_ITERATIONS (implicit Euler's one-step depth on stiff springs can need them)
 POLISH_ITERATIONS = 8
+MAX_POLISH_ITERATIONS = 32
 POLISH_TOLERANCE = 1e-14
 # Where walls meet at less than 90 degrees, moving a particle onto one wall can put it behind
 # another; the position passes then repeat (alternating projections onto the walls'

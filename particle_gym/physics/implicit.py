@@ -37,6 +37,8 @@ class ImplicitScratch(NamedTuple):
             (band[k, R] = A[R, R - k]); (1, 1) and unused for a chain.
         diag_saved, rhs_saved: (d, n, d) and (n, d), a chain's diagonal blocks and right-hand
             side kept across the free solve when walls hold particles (the solve overwrites them).
+        constrained: (n_walls, n) 1.0 for a held pair (i, w) that a chain's filtered solve
+            keeps on its wall in this substep (:func:`add_constraints`).
         bandwidth: b = max |i - j| over the springs (0 without springs; <= 1 is a chain).
     """
 
@@ -47,6 +49,7 @@ class ImplicitScratch(NamedTuple):
     band: np.ndarray
     diag_saved: np.ndarray
     rhs_saved: np.ndarray
+    constrained: np.ndarray
     bandwidth: int
 
 
@@ -57,13 +60,14 @@ def spring_bandwidth(spring_ij: np.ndarray) -> int:
     return int(np.abs(spring_ij[:, 0] - spring_ij[:, 1]).max())
 
 
-def new_implicit_scratch(blocks: int, n: int, d: int, bandwidth: int) -> ImplicitScratch:
+def new_implicit_scratch(blocks: int, n: int, d: int, bandwidth: int,
+                         num_walls: int = 0) -> ImplicitScratch:
     """An :class:`ImplicitScratch` whose arrays lead with a ``blocks`` axis (one per system)."""
     band = (d * (bandwidth + 1), n * d) if bandwidth > 1 else (1, 1)
     return ImplicitScratch(np.zeros((blocks, n, d)), np.zeros((blocks, n, d)),
                            np.zeros((blocks, d, n, d)), np.zeros((blocks, d, n, d)),
                            np.zeros((blocks, *band)), np.zeros((blocks, d, n, d)),
-                           np.zeros((blocks, n, d)), bandwidth)
+                           np.zeros((blocks, n, d)), np.zeros((blocks, num_walls, n)), bandwidth)
 
 
 @kernel(inline="always", **LANE_FLAGS)
@@ -272,26 +276,40 @@ def project_columns(blocks, i, normal, w, d):
 
 
 @kernel(**LANE_FLAGS)
-def constrain_to_walls(dyn, v0, free_dv, work, n, d):
-    """Baraff & Witkin's constraints by filtering (their section 5), for a chain's matrix: each
-    particle i a wall w holds (``dyn.held``) that the unconstrained solve ``free_dv`` (n, d)
-    would move into it, (v0_i + free_dv_i) . N < 0 (v0 (n, d) m/s), has its velocity change
-    dv_i kept in the wall's plane by solving
-    (S A S + (I - S)) dv = S rhs, S_i = I - N N^T (a product over its walls, which are
-    orthogonal in a corner) and S_j = I for the others: the row and column of block i are
-    projected and N N^T is added to its diagonal block. The matrix stays symmetric positive
-    definite and block-tridiagonal, and the particle's neighbours feel the wall in the same
-    solve."""
+def add_constraints(dyn, v0, dv, constrained, n, d):
+    """Mark ``constrained[w, i] = 1.0`` for each pair (i, w) a wall holds (``dyn.held``) that a
+    solution ``dv`` (n, d) of the step would move into the wall, (v0_i + dv_i) . N_w < 0 (v0
+    (n, d) m/s), and that is not marked yet; returns how many were marked. (A held particle
+    the solution does not move in is pulled off by the forces: free in this step.)"""
     normal = dyn.walls.normal
+    added = 0
     for w in range(normal.shape[0]):
         for i in range(n):
-            if dyn.held[w, i, 0] == 0.0:
+            if dyn.held[w, i, 0] == 0.0 or constrained[w, i] != 0.0:
                 continue
             inward = 0.0
             for k in range(d):
-                inward += (v0[i, k] + free_dv[i, k]) * normal[w, k]
-            if not inward < 0.0:
-                continue  # the forces pull it off the wall: free in this step
+                inward += (v0[i, k] + dv[i, k]) * normal[w, k]
+            if inward < 0.0:
+                constrained[w, i] = 1.0
+                added += 1
+    return added
+
+
+@kernel(**LANE_FLAGS)
+def constrain_to_walls(dyn, constrained, work, n, d):
+    """Baraff & Witkin's constraints by filtering (their section 5), for a chain's matrix: each
+    pair (i, w) marked in ``constrained`` has particle i's velocity change dv_i kept in wall
+    w's plane by solving (S A S + (I - S)) dv = S rhs, S_i = I - N N^T (a product over its
+    walls, which are orthogonal in a corner) and S_j = I for the others: the row and column of
+    block i are projected and N N^T is added to its diagonal block. The matrix stays symmetric
+    positive definite and block-tridiagonal, and the particle's neighbours feel the wall in the
+    same solve."""
+    normal = dyn.walls.normal
+    for w in range(normal.shape[0]):
+        for i in range(n):
+            if constrained[w, i] == 0.0:
+                continue
             project_rows(work.diag, i, normal, w, d)
             project_columns(work.diag, i, normal, w, d)
             if i + 1 < n:
@@ -312,11 +330,13 @@ def constrain_to_walls(dyn, v0, free_dv, work, n, d):
 def implicit_euler(dyn, lanes, h, scratch, width, dim):
     """One linearised backward-Euler substep of one system (``width`` = 1), in place.
 
-    With walls holding particles, a chain's step is solved twice: once free, and once with the
-    held particles that the free solution moves into their walls kept on the planes
-    (:func:`constrain_to_walls`; the others are pulled off and leave). Any other spring graph's
-    solve is not filtered, and its held particles are stopped on the wall after the solve
-    (``collisions.settle_contacts``)."""
+    With walls holding particles, a chain's step is solved free first; the held particles that
+    the solution moves into their walls are then kept on the planes (:func:`add_constraints`,
+    :func:`constrain_to_walls`) and the filtered system is solved again, until no other held
+    particle is moved in (the set only grows: keeping one particle on its wall can push a
+    neighbour that the free solution pulled off into its own). The held particles left free
+    are pulled off and leave. Any other spring graph's solve is not filtered, and its held
+    particles are stopped on the wall after the solve (``collisions.settle_contacts``)."""
     n = lanes.x.shape[0]
     work = scratch.implicit
     assemble(dyn, lanes, h, scratch, dim)
@@ -330,16 +350,27 @@ def implicit_euler(dyn, lanes, h, scratch, width, dim):
                 rhs_saved[i, r] = rhs[i, r]
                 for c in range(dim):
                     diag_saved[r, i, c] = diag[r, i, c]
-        solve_block_tridiagonal(work, n, dim)
-        free_dv = scratch.xt.reshape((n, dim))  # (the explicit methods' stage state; free here)
-        for i in range(n):
-            for k in range(dim):
-                free_dv[i, k] = rhs[i, k]
-                rhs[i, k] = rhs_saved[i, k]
-                for c in range(dim):
-                    diag[k, i, c] = diag_saved[k, i, c]
-        constrain_to_walls(dyn, lanes.v.reshape((n, dim)), free_dv, work, n, dim)
-    if work.bandwidth <= 1:
+        solve_block_tridiagonal(work, n, dim)  # free
+        v0 = lanes.v.reshape((n, dim))
+        trial_dv = scratch.xt.reshape((n, dim))  # (the explicit methods' stage state; free here)
+        constrained = work.constrained
+        for w in range(constrained.shape[0]):
+            for i in range(n):
+                constrained[w, i] = 0.0
+        for _ in range(constrained.size + 1):  # each round but the last marks a pair or more
+            for i in range(n):
+                for k in range(dim):
+                    trial_dv[i, k] = rhs[i, k]
+            if add_constraints(dyn, v0, trial_dv, constrained, n, dim) == 0:
+                break  # the last solution moves no free held particle into its wall
+            for i in range(n):
+                for k in range(dim):
+                    rhs[i, k] = rhs_saved[i, k]
+                    for c in range(dim):
+                        diag[k, i, c] = diag_saved[k, i, c]
+            constrain_to_walls(dyn, constrained, work, n, dim)
+            solve_block_tridiagonal(work, n, dim)
+    elif work.bandwidth <= 1:
         solve_block_tridiagonal(work, n, dim)
     else:
         solve_banded_cholesky(work, n, dim)

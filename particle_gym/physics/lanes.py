@@ -30,6 +30,7 @@ from numba.extending import overload
 
 from particle_gym.physics.collisions import (
     MAX_EVENTS_PER_SUBSTEP,
+    MAX_POLISH_ITERATIONS,
     MAX_RELOCATIONS,
     POLISH_ITERATIONS,
     POLISH_TOLERANCE,
@@ -244,7 +245,8 @@ def new_work(num_envs: int, num_particles: int, dim: int, integrator: str,
     width = lane_width(num_envs, integrator)
     blocks = -(-num_envs // width)
     if integrator == "implicit_euler":
-        implicit = new_implicit_scratch(blocks, num_particles, dim, spring_bandwidth(spring_ij))
+        implicit = new_implicit_scratch(blocks, num_particles, dim, spring_bandwidth(spring_ij),
+                                        num_walls)
     else:  # of zero size: the same type for every integrator
         implicit = new_implicit_scratch(blocks, 0, dim, 0)
     lanes, scratch = _new_lanes_and_scratch(blocks, num_particles, dim, width, num_walls)
@@ -278,7 +280,7 @@ def block_implicit(implicit, b):
     """The :class:`~particle_gym.physics.implicit.ImplicitScratch` of block ``b``."""
     s = implicit
     return ImplicitScratch(s.rhs[b], s.g[b], s.diag[b], s.off[b], s.band[b], s.diag_saved[b],
-                           s.rhs_saved[b], s.bandwidth)
+                           s.rhs_saved[b], s.constrained[b], s.bandwidth)
 
 
 def run_substeps(model, lanes, stepping, scratch, events, method, width, dim):
@@ -402,9 +404,13 @@ def polish_crossing(dyn, one, scratch, x0, v0, t0, i, w, s, span, method, dim):
     """(s, d, v_n): the time s in [0, span] (s) at which particle i meets wall w when the system
     ``one`` (a :class:`Lanes` of one lane) is stepped from the restart state x0, v0 (n, d, 1)
     at time t0 by s, refined from the estimate ``s`` on the stepped depth d(s): one Newton step
-    s <- s - d / v_n, then secant steps, POLISH_ITERATIONS integrations at most, until
-    |d| <= POLISH_TOLERANCE. Leaves the system stepped by the returned s in ``one``, with its
-    particle i's depth d (m) and normal velocity v_n (m/s) there."""
+    s <- s - d / v_n, then secant steps, until |d| <= POLISH_TOLERANCE: POLISH_ITERATIONS
+    integrations at most, or MAX_POLISH_ITERATIONS while |d| > TOUCH. The steps are kept inside
+    the bracket [lo, hi] of the crossing (d(lo) >= 0, d(hi) < 0; at first [0, span]): one that
+    leaves it, or a slope that is not negative, bisects it instead (implicit Euler's one-step
+    depth on stiff springs can be far from the interpolant's). Leaves the system stepped by the
+    returned s in ``one``, with its particle i's depth d (m) and normal velocity v_n (m/s)
+    there."""
     method = literally(method)
     dim = literally(dim)
     walls = dyn.walls
@@ -414,7 +420,8 @@ def polish_crossing(dyn, one, scratch, x0, v0, t0, i, w, s, span, method, dim):
     depth_before = 0.0
     depth = 0.0
     vn = 0.0
-    for polish in range(POLISH_ITERATIONS):
+    lo, hi = 0.0, span  # the restart state is not behind the wall, the whole step ends behind it
+    for polish in range(MAX_POLISH_ITERATIONS):
         restart(x, v, x0, v0)
         t[0] = t0
         integrate(dyn, one, s, scratch, method, 1, dim)
@@ -423,15 +430,21 @@ def polish_crossing(dyn, one, scratch, x0, v0, t0, i, w, s, span, method, dim):
         for k in range(dim):
             depth += (x[i, k, 0] - walls.point[w, k]) * walls.normal[w, k]
             vn += v[i, k, 0] * walls.normal[w, k]
-        if abs(depth) <= POLISH_TOLERANCE or polish == POLISH_ITERATIONS - 1:
+        if (abs(depth) <= POLISH_TOLERANCE or polish == MAX_POLISH_ITERATIONS - 1
+                or (polish >= POLISH_ITERATIONS - 1 and abs(depth) <= TOUCH)):
             break  # the system is at s
+        if depth > 0.0:
+            lo = max(lo, s)
+        else:
+            hi = min(hi, s)
         # Newton with d' = v_n first, then secant steps on the stepped depth (its slope in s is
         # the stepped solution's, off v_n by the method's error, e.g. on stiff springs)
         slope = vn if polish == 0 else (depth - depth_before) / (s - s_before)
-        if not slope < 0.0:
-            break
         s_before, depth_before = s, depth
-        s = min(max(s - depth / slope, 0.0), span)
+        if slope < 0.0 and lo < s - depth / slope < hi:
+            s = s - depth / slope
+        else:
+            s = 0.5 * (lo + hi)
         if s == s_before:
             break
     return s, depth, vn

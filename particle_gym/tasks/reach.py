@@ -95,8 +95,7 @@ class ChainReach(ChainTask):
     chain lying still on the floor makes only resting contacts, one per particle per substep.
     ``n_fixes`` counts the particles the walls' last line of defence moved back from behind a
     wall, where an impact could not be located exactly: past the cap of located impacts per
-    substep (``MAX_EVENTS_PER_SUBSTEP``), or where the located time could not be polished (rare:
-    implicit Euler on springs of 1e5 N/m and stiffer, at 1 substep per action).
+    substep (``MAX_EVENTS_PER_SUBSTEP``); 0 in ordinary play.
 
     ## Starting State
 
