@@ -187,8 +187,8 @@ def test_bounce_apexes_of_the_first_order_methods_converge(integrator):
 def test_implicit_euler_with_stiff_springs_between_walls(stiffness):
     """One implicit substep per 50 ms action with springs of up to 1e7 N/m (h omega up to
     ~700): held particles are kept on the floor inside the solve, so no spring is crushed by a
-    wall after it. 10^4 random actions: nothing diverges, everything finite, and the energy
-    never exceeds the reset's plus the control's work."""
+    wall after it. 10^4 random actions: nothing diverges, everything finite, the energy never
+    exceeds the reset's plus the control's work, and the last line of defence never fires."""
     env = gym.make("particle_gym/ChainReach-v0", integrator="implicit_euler",
                    spring_stiffness=stiffness, substeps=1)
     batch = env.unwrapped.batch
@@ -201,6 +201,7 @@ def test_implicit_euler_with_stiff_springs_between_walls(stiffness):
         obs, _, terminated, truncated, info = env.step(env.action_space.sample())
         budget += float((batch.system.control[0] * (batch.system.x[0] - x_before)).sum())
         assert not info["diverged"]
+        assert info["n_fixes"] == 0  # every impact located, no held particle pushed in
         assert np.all(np.isfinite(obs))
         assert info["energy"] <= budget + 1e-9 * abs(budget)
         impacts += info["n_impacts"]
