@@ -11,6 +11,7 @@ copy of the dynamics or of a reward.
 
 from __future__ import annotations
 
+import functools
 import importlib
 
 import numpy as np
@@ -26,6 +27,21 @@ from particle_gym.physics.lanes import Stepping, batch_energy
 from particle_gym.physics.substeps import auto_substeps
 
 RENDER_MODES = ("human", "rgb_array")
+
+
+def info_builder(names: tuple[str, ...]):
+    """A function ``row -> {names[j]: row[2 + j]}``: a single env's info dict from its output
+    record as a tuple (``out.item(0)``: reward, terminated, then the info entries in order).
+
+    Generated as a dict display with constant keys, which Python builds in one instruction;
+    ``dict(zip(names, row[2:]))`` costs a good part of a small chain's whole step (measured in
+    docs/benchmarks.md, "Per-call costs cut"). ``names`` must be strings (their ``repr`` is the
+    generated code's literal).
+    """
+    if not all(type(name) is str for name in names):
+        raise TypeError(f"info names must be str, got {names!r}")
+    entries = ", ".join(f"{name!r}: row[{2 + j}]" for j, name in enumerate(names))
+    return eval(f"lambda row: {{{entries}}}", {})  # the code is str literals and indices only
 
 
 def resolve_task(task) -> type[Task]:
@@ -132,12 +148,15 @@ class Batch:
         self.obs = np.zeros((num_envs, len(low)))
         self.out = np.zeros(num_envs, dtype=task_class.output_dtype())
         self.info_names = task_class.info_names()
+        self._action_shapes = ((num_envs, self.action_dim), (self.action_dim,))
         self.buffers = env_step.new_buffers(num_envs, n, d, self.action_dim)
         self.config = env_step.StepConfig(Stepping(float(self.h), int(self.substeps)),
                                           scene.actuated, float(p.max_force),
                                           float(self.speed_limit),
                                           float(self.task.energy_slack()))
-        self._step_call = self._score_call = self.step_runner = None  # bound at the first step
+        # bound at the first step
+        self._step_call = self._score_call = self.step_runner = self._single_info = None
+        self._energy_call = None  # bound at the first reset
 
     @property
     def parallel(self) -> bool:
@@ -145,7 +164,8 @@ class Batch:
         return self.system.parallel
 
     def _bind(self) -> None:
-        """The two compiled calls of a step with their arguments, bound at the first step.
+        """The two compiled calls of a step with their arguments, and the single env's info
+        builder, bound at the first step.
 
         Every argument is an array this batch owns and updates in place, or a constant, so the
         argument tuples are built once and the compiled functions looked up for their types once
@@ -163,13 +183,16 @@ class Batch:
         self._step_call = bind(env_step.env_step, args(sys.work), (5, 6, 7), what=what)
         # every part checks the whole action first, so all refuse or none does
         self.step_runner = sys.runner(self._step_call, args, combine=all)
-        score, self._score_args = self.task.scoring(self)
-        self._score_call = bind(score, self._score_args, what=what)
+        score, score_args = self.task.scoring(self)
+        self._score_call = functools.partial(bind(score, score_args, what=what), *score_args)
+        self._single_info = info_builder(self.info_names)
 
     def __getstate__(self):
-        # compiled entry points do not pickle: drop them, the next step binds them again
+        # compiled entry points (and the generated info builder) do not pickle: drop them, the
+        # next step binds them again
         state = self.__dict__.copy()
-        state["_step_call"] = state["_score_call"] = state["step_runner"] = None
+        for name in ("_step_call", "_score_call", "step_runner", "_single_info", "_energy_call"):
+            state[name] = None
         return state
 
     # --- reset -------------------------------------------------------------------------------
@@ -196,7 +219,10 @@ class Batch:
         sys, b = self.system, self.buffers
         envs = np.asarray(envs, dtype=np.intp)
         energy = np.empty((len(envs), 3))
-        batch_energy(sys.model, sys.x[envs], sys.v[envs], energy)
+        x, v = sys.x[envs], sys.v[envs]
+        if self._energy_call is None:  # looked up once for these types (every reset's are)
+            self._energy_call = bind(batch_energy, (sys.model, x, v, energy))
+        self._energy_call(sys.model, x, v, energy)
         b.energy[envs] = energy
         b.energy_budget[envs] = energy.sum(axis=1)
 
@@ -217,7 +243,7 @@ class Batch:
         a = action if isinstance(action, np.ndarray) else np.asarray(action, dtype=np.float64)
         if single and self.num_envs != 1:
             raise ValueError(f"single=True needs a batch of one env, this one has {self.num_envs}")
-        want = (self.action_dim,) if single else (self.num_envs, self.action_dim)
+        want = self._action_shapes[single]
         if a.shape != want:
             raise ValueError(f"action must have shape {want}, got shape {a.shape}")
         if single:
@@ -228,7 +254,7 @@ class Batch:
             self._bind()
         if not self.step_runner.call():
             raise ValueError(f"action must be finite, got {action!r}")
-        self._score_call(*self._score_args)
+        self._score_call()
 
     def step(self, action: np.ndarray):
         """``advance``, then (obs, reward, terminated, info) as new arrays leading with the batch
@@ -243,7 +269,7 @@ class Batch:
         terminated bool, info of Python scalars). ``action``: (action_dim,)."""
         self.advance(action, single=True)
         row = self.out.item(0)
-        return self.obs[0].copy(), row[0], row[1], dict(zip(self.info_names, row[2:], strict=True))
+        return self.obs[0].copy(), row[0], row[1], self._single_info(row)
 
     def observe(self) -> np.ndarray:
         """(num_envs, obs_dim), a new array: positions, velocities, then the task's entries."""
