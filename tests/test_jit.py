@@ -296,3 +296,51 @@ def test_entry_points_built_from_cached_inner_kernels_give_the_same_bits(package
 
     run("rk4", "shared")
     assert run("midpoint", "shared") == run("midpoint", "fresh")
+
+
+# --- packed arguments -------------------------------------------------------------------------
+
+
+def test_packed_arguments_are_the_arrays_themselves_and_keep_them_alive():
+    """An entry point reads a PackedArgs bundle through ``unpack``: the very arrays (in-place
+    updates made after packing are seen, writes land in them), the constants of the moment of
+    packing, and arrays kept alive by the PackedArgs alone."""
+    import collections
+    import gc
+
+    import numpy as np
+
+    Bundle = collections.namedtuple("Bundle", "source target scale count")
+
+    @numba.njit(_nrt=False)
+    def scaled_copy(packed):
+        bundle = jit.unpack(packed)
+        for i in range(bundle.count):
+            bundle.target[i] = bundle.scale * bundle.source[i]
+        return bundle.source.shape[0]
+
+    with pytest.raises(numba.core.errors.TypingError):  # unpack takes a PackedArgs only
+        numba.njit(lambda a: jit.unpack(a))(1.0)
+    source, target = np.arange(5.0), np.zeros(5)
+    packed = jit.PackedArgs(Bundle(source, target, 2.0, 4))
+    source[:] = [10.0, 20.0, 30.0, 40.0, 50.0]  # after packing: seen
+    assert scaled_copy(packed) == 5
+    assert target.tolist() == [20.0, 40.0, 60.0, 80.0, 0.0]  # count 4: the last left alone
+
+    # the only reference to the arrays is the PackedArgs: they stay alive and readable
+    kept = jit.PackedArgs(Bundle(np.full(3, 7.0), np.zeros(3), 1.0, 3))
+    gc.collect()
+    junk = [np.full(3, -1.0) for _ in range(100)]  # would reuse freed memory
+    assert scaled_copy(kept) == 3
+    assert kept.args.target.tolist() == [7.0, 7.0, 7.0]
+    del junk
+
+
+def test_packed_arguments_refuse_to_pickle():
+    """A PackedArgs holds memory addresses, which mean nothing in another process."""
+    import pickle
+
+    import numpy as np
+
+    with pytest.raises(TypeError, match="does not pickle"):
+        pickle.dumps(jit.PackedArgs((np.zeros(2),)))

@@ -22,7 +22,7 @@ from particle_gym.envs.params import EnvParams, InvalidArgumentError, split_kwar
 from particle_gym.envs.scene import Scene
 from particle_gym.envs.task import Task
 from particle_gym.physics import INTEGRATORS, ParticleSystem
-from particle_gym.physics.jit import bind
+from particle_gym.physics.jit import PackedArgs, bind
 from particle_gym.physics.lanes import Stepping, batch_energy
 from particle_gym.physics.substeps import auto_substeps
 
@@ -156,6 +156,7 @@ class Batch:
                                           float(self.task.energy_slack()))
         # bound at the first step
         self._step_call = self._score_call = self.step_runner = self._single_info = None
+        self._first_obs = None
         self._energy_call = None  # bound at the first reset
 
     @property
@@ -170,28 +171,32 @@ class Batch:
         Every argument is an array this batch owns and updates in place, or a constant, so the
         argument tuples are built once and the compiled functions looked up for their types once
         (``physics.jit.bind``), not on every step. The tuples hold the arrays themselves: the
-        batch updates them in place (``a[...] = ...``) and never rebinds them.
+        batch updates them in place (``a[...] = ...``) and never rebinds them. The env step's
+        bundles are packed (``physics.jit.PackedArgs``: unboxed once, here, instead of 64 arrays
+        at every call), one PackedArgs for the whole workspace and one per thread's part.
         """
         sys = self.system
         code = INTEGRATORS[sys.integrator].code
 
         def args(part):  # the whole workspace, or one part of it for a thread
-            return (sys.model, sys.state, self.config, self.buffers, part, code, sys.lane_width,
-                    self.scene.dim)
+            packed = PackedArgs((sys.model, sys.state, self.config, self.buffers, part))
+            return packed, code, sys.lane_width, self.scene.dim
 
         what = f"{type(self.task).__name__}: {sys.describe()}"
-        self._step_call = bind(env_step.env_step, args(sys.work), (5, 6, 7), what=what)
+        self._step_call = bind(env_step.env_step, args(sys.work), (1, 2, 3), what=what)
         # every part checks the whole action first, so all refuse or none does
         self.step_runner = sys.runner(self._step_call, args, combine=all)
         score, score_args = self.task.scoring(self)
         self._score_call = functools.partial(bind(score, score_args, what=what), *score_args)
         self._single_info = info_builder(self.info_names)
+        self._first_obs = self.obs[0]  # the view a single env's step copies (a pickle copies it)
 
     def __getstate__(self):
         # compiled entry points (and the generated info builder) do not pickle: drop them, the
         # next step binds them again
         state = self.__dict__.copy()
-        for name in ("_step_call", "_score_call", "step_runner", "_single_info", "_energy_call"):
+        for name in ("_step_call", "_score_call", "step_runner", "_single_info", "_energy_call",
+                     "_first_obs"):
             state[name] = None
         return state
 
@@ -269,7 +274,7 @@ class Batch:
         terminated bool, info of Python scalars). ``action``: (action_dim,)."""
         self.advance(action, single=True)
         row = self.out.item(0)
-        return self.obs[0].copy(), row[0], row[1], self._single_info(row)
+        return self._first_obs.copy(), row[0], row[1], self._single_info(row)
 
     def observe(self) -> np.ndarray:
         """(num_envs, obs_dim), a new array: positions, velocities, then the task's entries."""

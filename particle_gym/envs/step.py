@@ -31,7 +31,7 @@ import numpy as np
 from numba import literally
 
 from particle_gym.physics.forces import energy
-from particle_gym.physics.jit import LANE_FLAGS, kernel
+from particle_gym.physics.jit import LANE_FLAGS, kernel, unpack
 from particle_gym.physics.lanes import Stepping, advance_block, finite_and_slower_than
 
 # m/s: velocity components smaller than this are set to zero after an env step; far below any
@@ -146,15 +146,26 @@ def guard(model, state, config, buffers, e, t_end):
 
 
 @kernel(entry=True, nogil=True, **LANE_FLAGS)
-def env_step(model, state, config, buffers, work, method, width, dim):
-    """Step the envs of the blocks of ``work`` (``Work.split`` parts run on threads: it releases
-    the GIL).
+def env_step(packed, method, width, dim):
+    """Step the envs of the blocks of ``work``, where ``packed`` is a
+    :class:`~particle_gym.physics.jit.PackedArgs` of ``(model, state, config, buffers, work)``
+    (``Work.split`` parts run on threads: it releases the GIL); see :func:`step_envs`.
+
+    The entry point of a step: the whole call tree below it is optimised and compiled to machine
+    code here, once (``physics.jit``, "inner kernels"), and its arguments are unboxed once, when
+    they are packed (``physics.jit``, "packed arguments").
+    """
+    model, state, config, buffers, work = unpack(packed)
+    return step_envs(model, state, config, buffers, work, method, width, dim)
+
+
+@kernel(**LANE_FLAGS)
+def step_envs(model, state, config, buffers, work, method, width, dim):
+    """Step the envs of the blocks of ``work``.
 
     Returns False, having changed nothing, if an entry of ``buffers.action`` is not finite; else
     True, with the results in ``buffers`` and the new state in ``state``. ``method`` (the
-    integrator's code), ``width`` (the lanes of ``work``) and ``dim`` are compiled in. The
-    entry point of a step: the whole call tree below it is optimised and compiled to machine
-    code here, once (``physics.jit``, "inner kernels").
+    integrator's code), ``width`` (the lanes of ``work``) and ``dim`` are compiled in.
     """
     method = literally(method)
     width = literally(width)

@@ -39,12 +39,15 @@ import tempfile
 import threading
 
 import numba
+import numpy as np
+from llvmlite import ir as llvm_ir
 from numba.core.caching import CompileResultCacheImpl, FunctionCache, _CacheLocator
 from numba.core.codegen import JITCodeLibrary
 from numba.core.compiler import CompilerBase, DefaultPassBuilder
 from numba.core.compiler_machinery import register_pass
-from numba.core.registry import CPUDispatcher
+from numba.core.registry import CPUDispatcher, cpu_target
 from numba.core.typed_passes import NativeLowering
+from numba.extending import NativeValue, intrinsic, models, register_model, typeof_impl, unbox
 
 logger = logging.getLogger("particle_gym")
 
@@ -401,3 +404,97 @@ def bind(dispatcher, args: tuple, literal_args: tuple = (), what: str = "this sc
 # allocate arrays. Entry points that allocate nothing take them too: called from Python, such a
 # function unboxes each array argument without allocating a reference-counted record for it.
 LANE_FLAGS = dict(_nrt=False, error_model="numpy")
+
+
+# --- packed arguments: a bundle unboxed once, not at every call --------------------------------
+#
+# Called from Python, a compiled function unboxes every array of every bundle it is passed (for
+# an env step: 64 arrays, a tenth of a small chain's whole step, docs/benchmarks.md). A bundle
+# that is the same arrays at every call can be unboxed once instead: :class:`PackedArgs` stores
+# its native form (numba's array structs: data pointer, shape, strides) in memory it owns, and an
+# entry point taking a PackedArgs unboxes one address and loads the bundle from there with
+# :func:`unpack`.
+
+
+class PackedArgsType(numba.types.Type):
+    """numba's type of a :class:`PackedArgs` whose bundle has type ``args_type``; its native
+    value is the address of the stored bundle."""
+
+    def __init__(self, args_type):
+        self.args_type = args_type
+        super().__init__(name=f"PackedArgs({args_type})")
+
+
+@register_model(PackedArgsType)
+class _PackedArgsModel(models.PrimitiveModel):
+    def __init__(self, dmm, fe_type):
+        super().__init__(dmm, fe_type, llvm_ir.IntType(64))
+
+
+@unbox(PackedArgsType)
+def _unbox_packed_args(typ, obj, c):
+    address = c.pyapi.object_getattr_string(obj, "address")
+    value = c.pyapi.number_as_ssize_t(address)
+    c.pyapi.decref(address)
+    return NativeValue(value, is_error=c.pyapi.c_api_error())
+
+
+@intrinsic
+def _store_bundle(typingctx, address, bundle):
+    """*(address) <- bundle, in numba's native form of the bundle's type."""
+    def codegen(context, builder, signature, args):
+        pointer_type = context.get_value_type(signature.args[1]).as_pointer()
+        builder.store(args[1], builder.inttoptr(args[0], pointer_type))
+        return context.get_dummy_value()
+
+    return numba.types.none(address, bundle), codegen
+
+
+@intrinsic
+def unpack(typingctx, packed):
+    """The bundle a :class:`PackedArgs` argument holds (compiled code only)."""
+    if not isinstance(packed, PackedArgsType):
+        return None
+    bundle_type = packed.args_type
+
+    def codegen(context, builder, signature, args):
+        pointer_type = context.get_value_type(bundle_type).as_pointer()
+        return builder.load(builder.inttoptr(args[0], pointer_type))
+
+    return bundle_type(packed), codegen
+
+
+@kernel(entry=True, _nrt=False)
+def _store(address, bundle):
+    _store_bundle(address, bundle)
+
+
+class PackedArgs:
+    """A tuple of arrays and constants (a bundle of named tuples) stored once in numba's native
+    form, for an entry point to load with :func:`unpack` instead of unboxing every array at every
+    call.
+
+    The stored form points into the arrays' memory: it is valid while they live, which this
+    object ensures by holding them (``args``), and it sees every in-place update of them; like a
+    bound call (:func:`bind`), it is the arrays and constants of the moment it was made, so a
+    replaced array or a new constant needs a new PackedArgs. Compiled with ``_nrt=False``, the
+    stored arrays carry no reference count of their own.
+    """
+
+    def __init__(self, args: tuple):
+        self.args = args
+        self.args_type = numba.typeof(args)
+        context = cpu_target.target_context
+        size = context.get_abi_sizeof(context.get_value_type(self.args_type))
+        align = 16
+        self._memory = np.zeros(size + align, dtype=np.uint8)
+        self.address = -self._memory.ctypes.data % align + self._memory.ctypes.data
+        _store(self.address, args)
+
+    def __reduce__(self):
+        raise TypeError("PackedArgs holds memory addresses and does not pickle")
+
+
+@typeof_impl.register(PackedArgs)
+def _typeof_packed_args(value, context):
+    return PackedArgsType(value.args_type)
