@@ -15,7 +15,7 @@ from particle_gym.envs.task import (
     record_common,
     snap_onto_box,
 )
-from particle_gym.physics.jit import LANE_FLAGS, kernel
+from particle_gym.physics.jit import LANE_FLAGS, PackedArgs, kernel, unpack
 
 
 @dataclass(frozen=True)
@@ -145,8 +145,8 @@ class ChainBounce(ChainTask):
         _observe(self.arrays, batch.system.x, batch.system.v, batch.obs)
 
     def scoring(self, batch):
-        return _score, (self.arrays, batch.system.x, batch.system.v, batch.buffers, batch.obs,
-                        batch.out)
+        bundle = (self.arrays, batch.system.x, batch.system.v, batch.buffers, batch.obs, batch.out)
+        return _score, (PackedArgs(bundle),)
 
     def draw(self, canvas, env):
         canvas.height_line(self.params.target_height)
@@ -177,7 +177,14 @@ def _observe(task, x, v, obs):
 
 
 @kernel(entry=True, **LANE_FLAGS)
-def _score(task, x, v, step, obs, out):
+def _score(packed):
+    """The scoring entry point: :func:`_score_envs` on the bundle (task, x, v, step, obs, out)
+    of ``packed``, a ``jit.PackedArgs`` (unboxed once, when the batch binds it)."""
+    _score_envs(*unpack(packed))
+
+
+@kernel(**LANE_FLAGS)
+def _score_envs(task, x, v, step, obs, out):
     """reward = min(apex, box_height) / target_height - ctrl_cost_weight * sum(action**2), with
     apex = y + max(v_y, 0)^2 / (2 g) the height the centre of mass would reach in free flight;
     success once y >= target_height in the episode; terminated only when diverged."""

@@ -18,7 +18,7 @@ from particle_gym.envs.task import (
     snap_onto_box,
     uniform_in,
 )
-from particle_gym.physics.jit import LANE_FLAGS, kernel
+from particle_gym.physics.jit import LANE_FLAGS, PackedArgs, kernel, unpack
 
 
 @dataclass(frozen=True)
@@ -159,8 +159,9 @@ class ChainHold(ChainTask):
         _observe(self._arrays(batch), batch.system.x, batch.system.v, batch.obs)
 
     def scoring(self, batch):
-        return _score, (self._arrays(batch), batch.system.x, batch.system.v, batch.buffers,
-                        batch.obs, batch.out)
+        bundle = (self._arrays(batch), batch.system.x, batch.system.v, batch.buffers, batch.obs,
+                  batch.out)
+        return _score, (PackedArgs(bundle),)
 
     def draw(self, canvas, env):
         canvas.target(self.target[env], self.params.success_radius)
@@ -190,7 +191,14 @@ def _observe(task, x, v, obs):
 
 
 @kernel(entry=True, **LANE_FLAGS)
-def _score(task, x, v, step, obs, out):
+def _score(packed):
+    """The scoring entry point: :func:`_score_envs` on the bundle (task, x, v, step, obs, out)
+    of ``packed``, a ``jit.PackedArgs`` (unboxed once, when the batch binds it)."""
+    _score_envs(*unpack(packed))
+
+
+@kernel(**LANE_FLAGS)
+def _score_envs(task, x, v, step, obs, out):
     """reward = -distance - ctrl_cost_weight * sum(action**2); success while distance <
     success_radius; terminated only when diverged."""
     for e in range(x.shape[0]):
