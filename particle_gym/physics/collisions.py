@@ -117,10 +117,9 @@ def hold_on_walls(walls, held, holds, a, tmp, width, dim):
     from the derivative evaluation while some pair is held."""
     width = literally(width)
     dim = literally(dim)
-    n = a.shape[0]
     inward = tmp[0]
     for listed in range(holds[0]):
-        w, i = divmod(holds[1 + listed], n)
+        w, i = holds[1 + 2 * listed], holds[2 + 2 * listed]
         normal_speeds(a, i, walls, w, inward, width, dim)
         for lane in range(width):
             inward[lane] = min(inward[lane], 0.0) * held[w, i, lane]
@@ -237,9 +236,11 @@ def settle_contacts(walls, x, v, held, holds, contacts, impacts, fixes, tmp, wid
     * one behind a wall is moved back onto the plane (the last line of defence; ``fixes`` + 1
       if it was more than TOUCH behind);
     * ``held`` (n_walls, n, W) is set for the pairs now held (d <= TOUCH, v_n <= HOLD_SPEED)
-      (:func:`count_resting` counts them as contacts); ``holds`` (1 + n_walls n,) int64 lists
-      the pairs held in some lane: holds[0] of them, then their indices w n + i in
-      wall-then-particle order.
+      (:func:`count_resting` counts them as contacts); ``holds`` (1 + 2 n_walls n,) int64 lists
+      the pairs held in some lane: holds[0] of them, then each pair's wall w and particle i
+      (holds[1 + 2 j], holds[2 + 2 j]) in wall-then-particle order. (Stored apart, not as
+      w n + i: the divmod that took them apart ran for every held pair in every derivative
+      evaluation.)
 
     Where walls meet at less than 90 degrees and a particle was moved, the position passes
     repeat as described in the module docstring. A pair apart from its wall in every lane, or
@@ -299,8 +300,10 @@ def settle_contacts(walls, x, v, held, holds, contacts, impacts, fixes, tmp, wid
                     held[w, i, lane] = 1.0 if hold else 0.0
                     count += hold
             if count > 0:
-                holds[0] += 1
-                holds[holds[0]] = w * n + i
+                listed = holds[0]
+                holds[1 + 2 * listed] = w
+                holds[2 + 2 * listed] = i
+                holds[0] = listed + 1
     if not moved or normal.shape[0] < 2 or normals_orthogonal_or_parallel(normal):
         return
     for _ in range(MAX_COLLISION_PASSES):
@@ -329,8 +332,7 @@ def settle_contacts(walls, x, v, held, holds, contacts, impacts, fixes, tmp, wid
 def count_resting(held, holds, contacts):
     """contacts[lane] += the pairs held in each lane (``held`` (n_walls, n, W), listed in
     ``holds``, as :func:`settle_contacts` leaves them): a substep's resting contacts."""
-    n = held.shape[1]
     for listed in range(holds[0]):
-        w, i = divmod(holds[1 + listed], n)
+        w, i = holds[1 + 2 * listed], holds[2 + 2 * listed]
         for lane in range(contacts.shape[0]):
             contacts[lane] += held[w, i, lane] > 0.0

@@ -45,7 +45,7 @@ class Dynamics(NamedTuple):
     winds: Winds
     walls: Walls
     held: np.ndarray  # (n_walls, n, W) 1.0 where wall w holds particle i (collisions.py)
-    holds: np.ndarray  # (1 + n_walls n,) int64: how many pairs are held in some lane, and which
+    holds: np.ndarray  # (1 + 2 n_walls n,) int64: how many pairs are held in some lane, and which
 
     @classmethod
     def of(cls, model, held=None, holds=None) -> Dynamics:

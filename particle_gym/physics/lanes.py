@@ -93,7 +93,7 @@ class Scratch(NamedTuple):
     """A block's integrator workspace: f, a, x0, v0, xt, vt, acc_x, acc_v, v_start, x_start
     (n, d, W) (forces, accelerations, stage and start states, RK4's sums, the substep's starting
     state); t_stage (W,) stage time; tmp (3, W) for the force and wall loops; held
-    (n_walls, n, W) and holds (1 + n_walls n,) int64, the pairs the walls hold
+    (n_walls, n, W) and holds (1 + 2 n_walls n,) int64, the pairs the walls hold
     (``collisions.settle_contacts``); implicit, an
     :class:`~particle_gym.physics.implicit.ImplicitScratch` of one system (of zero size for the
     other integrators)."""
@@ -233,7 +233,7 @@ def _new_lanes_and_scratch(blocks: int, num_particles: int, dim: int, width: int
     scratch = ScratchStore(aligned_zeros((blocks, len(SCRATCH_STACKED), *block)),
                            aligned_zeros((blocks, width)), aligned_zeros((blocks, 3, width)),
                            aligned_zeros((blocks, num_walls, num_particles, width)),
-                           np.zeros((blocks, 1 + num_walls * num_particles), dtype=np.int64))
+                           np.zeros((blocks, 1 + 2 * num_walls * num_particles), dtype=np.int64))
     return lanes, scratch
 
 
