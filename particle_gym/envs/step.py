@@ -159,13 +159,15 @@ def env_step(packed, method, width, dim):
     return step_envs(model, state, config, buffers, work, method, width, dim)
 
 
-@kernel(**LANE_FLAGS)
+@kernel(forceinline=True, **LANE_FLAGS)
 def step_envs(model, state, config, buffers, work, method, width, dim):
     """Step the envs of the blocks of ``work``.
 
     Returns False, having changed nothing, if an entry of ``buffers.action`` is not finite; else
     True, with the results in ``buffers`` and the new state in ``state``. ``method`` (the
-    integrator's code), ``width`` (the lanes of ``work``) and ``dim`` are compiled in.
+    integrator's code), ``width`` (the lanes of ``work``) and ``dim`` are compiled in. Inlined
+    by LLVM into :func:`env_step` (``forceinline``): called, the unpacked bundles went through
+    the call by value, hundreds of scalars (docs/benchmarks.md, "Arguments unboxed once").
     """
     method = literally(method)
     width = literally(width)

@@ -179,11 +179,12 @@ def _observe(task, x, v, obs):
 @kernel(entry=True, **LANE_FLAGS)
 def _score(packed):
     """The scoring entry point: :func:`_score_envs` on the bundle (task, x, v, step, obs, out)
-    of ``packed``, a ``jit.PackedArgs`` (unboxed once, when the batch binds it)."""
+    of ``packed``, a ``jit.PackedArgs`` (unboxed once, when the batch binds it); the body is
+    inlined here by LLVM (``forceinline``), as the env step's is."""
     _score_envs(*unpack(packed))
 
 
-@kernel(**LANE_FLAGS)
+@kernel(forceinline=True, **LANE_FLAGS)
 def _score_envs(task, x, v, step, obs, out):
     """reward = min(apex, box_height) / target_height - ctrl_cost_weight * sum(action**2), with
     apex = y + max(v_y, 0)^2 / (2 g) the height the centre of mass would reach in free flight;

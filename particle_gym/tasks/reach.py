@@ -226,11 +226,12 @@ def _observe(task, x, v, obs):
 @kernel(entry=True, **LANE_FLAGS)
 def _score(packed):
     """The scoring entry point: :func:`_score_envs` on the bundle (task, x, v, step, obs, out)
-    of ``packed``, a ``jit.PackedArgs`` (unboxed once, when the batch binds it)."""
+    of ``packed``, a ``jit.PackedArgs`` (unboxed once, when the batch binds it); the body is
+    inlined here by LLVM (``forceinline``), as the env step's is."""
     _score_envs(*unpack(packed))
 
 
-@kernel(**LANE_FLAGS)
+@kernel(forceinline=True, **LANE_FLAGS)
 def _score_envs(task, x, v, step, obs, out):
     """reward = -distance - ctrl_cost_weight * sum(action**2); success (and terminated) when
     distance < success_radius; terminated also when diverged."""
