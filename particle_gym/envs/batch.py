@@ -34,9 +34,9 @@ def info_builder(names: tuple[str, ...]):
     record as a tuple (``out.item(0)``: reward, terminated, then the info entries in order).
 
     Generated as a dict display with constant keys, which Python builds in one instruction;
-    ``dict(zip(names, row[2:]))`` costs a good part of a small chain's whole step (measured in
-    docs/benchmarks.md, "Per-call costs cut"). ``names`` must be strings (their ``repr`` is the
-    generated code's literal).
+    ``dict(zip(names, row[2:]))`` was a measurable part of a small chain's step (measured in
+    docs/benchmarks.md, "Arguments unboxed once, and the single env's Python"). ``names`` must
+    be strings (their ``repr`` is the generated code's literal).
     """
     if not all(type(name) is str for name in names):
         raise TypeError(f"info names must be str, got {names!r}")

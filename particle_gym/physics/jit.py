@@ -409,7 +409,7 @@ LANE_FLAGS = dict(_nrt=False, error_model="numpy")
 # --- packed arguments: a bundle unboxed once, not at every call --------------------------------
 #
 # Called from Python, a compiled function unboxes every array of every bundle it is passed (for
-# an env step: 64 arrays, a tenth of a small chain's whole step, docs/benchmarks.md). A bundle
+# an env step: 64 arrays; docs/benchmarks.md measures what that costs). A bundle
 # that is the same arrays at every call can be unboxed once instead: :class:`PackedArgs` stores
 # its native form (numba's array structs: data pointer, shape, strides) in memory it owns, and an
 # entry point taking a PackedArgs unboxes one address and loads the bundle from there with
