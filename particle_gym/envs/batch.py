@@ -156,7 +156,6 @@ class Batch:
                                           float(self.task.energy_slack()))
         # bound at the first step
         self._step_call = self._score_call = self.step_runner = self._single_info = None
-        self._first_obs = None
         self._energy_call = None  # bound at the first reset
 
     @property
@@ -189,14 +188,12 @@ class Batch:
         score, score_args = self.task.scoring(self)
         self._score_call = functools.partial(bind(score, score_args, what=what), *score_args)
         self._single_info = info_builder(self.info_names)
-        self._first_obs = self.obs[0]  # the view a single env's step copies (a pickle copies it)
 
     def __getstate__(self):
         # compiled entry points (and the generated info builder) do not pickle: drop them, the
         # next step binds them again
         state = self.__dict__.copy()
-        for name in ("_step_call", "_score_call", "step_runner", "_single_info", "_energy_call",
-                     "_first_obs"):
+        for name in ("_step_call", "_score_call", "step_runner", "_single_info", "_energy_call"):
             state[name] = None
         return state
 
@@ -274,7 +271,7 @@ class Batch:
         terminated bool, info of Python scalars). ``action``: (action_dim,)."""
         self.advance(action, single=True)
         row = self.out.item(0)
-        return self._first_obs.copy(), row[0], row[1], self._single_info(row)
+        return self.obs[0].copy(), row[0], row[1], self._single_info(row)
 
     def observe(self) -> np.ndarray:
         """(num_envs, obs_dim), a new array: positions, velocities, then the task's entries."""

@@ -91,9 +91,7 @@ class ParticleEnv(gym.Env):
         return self.batch.observe()[0], {k: v[0] for k, v in self.batch.reset_info().items()}
 
     def step(self, action):
-        if type(action) is not np.ndarray or action.dtype.kind not in "fiub":
-            action = as_action(action)
-        obs, reward, terminated, info = self.batch.step_single(action)
+        obs, reward, terminated, info = self.batch.step_single(as_action(action))
         if self.render_mode == "human":
             self.render()
         return obs, reward, terminated, False, info
