@@ -18,7 +18,8 @@ from particle_gym.physics.lanes import LANE_WIDTH
 
 REACH = "particle_gym/ChainReach-v0"
 
-# a later process: make, reset, step; print numba's cache hits and misses of the env step
+# a later process: make, reset, step; print numba's cache hits and misses of the env step, and
+# whether numba's compiler registries were imported (a compile needs them, loading does not)
 LATER_PROCESS = r"""
 import json, logging, sys
 import gymnasium as gym
@@ -33,7 +34,8 @@ env.reset(seed=0)
 env.step(env.action_space.sample())
 print(json.dumps({"hits": sum(step.env_step._cache_hits.values()),
                   "misses": sum(step.env_step._cache_misses.values()),
-                  "notices": len(notices)}))
+                  "notices": len(notices),
+                  "compiler registries": "numba.np.linalg" in sys.modules}))
 """
 
 
@@ -76,7 +78,7 @@ def test_a_later_process_loads_what_the_command_compiled(tmp_path):
                            env=fresh_env(tmp_path), capture_output=True, text=True, timeout=600)
     assert later.returncode == 0, later.stderr
     stats = json.loads(later.stdout.splitlines()[-1])
-    assert stats == {"hits": 1, "misses": 0, "notices": 0}
+    assert stats == {"hits": 1, "misses": 0, "notices": 0, "compiler registries": False}
 
 
 @pytest.mark.slow
@@ -87,3 +89,4 @@ def test_without_the_command_a_cold_process_compiles_and_says_so(tmp_path):
     assert cold.returncode == 0, cold.stderr
     stats = json.loads(cold.stdout.splitlines()[-1])
     assert stats["hits"] == 0 and stats["misses"] == 1 and stats["notices"] == 1
+    assert stats["compiler registries"]

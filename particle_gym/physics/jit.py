@@ -46,6 +46,7 @@ from numba.core.codegen import JITCodeLibrary
 from numba.core.compiler import CompilerBase, DefaultPassBuilder
 from numba.core.compiler_machinery import register_pass
 from numba.core.registry import CPUDispatcher, cpu_target
+from numba.core.runtime import rtsys
 from numba.core.typed_passes import NativeLowering
 from numba.extending import NativeValue, intrinsic, models, register_model, typeof_impl, unbox
 
@@ -190,8 +191,14 @@ class PackageCache(FunctionCache):
     _impl_class = _PackageCacheImpl
 
     def load_overload(self, sig, target_context):
+        # numba's FunctionCache.load_overload refreshes the whole target context first, which
+        # imports every typing and lowering registry of numba (and, through its BLAS check,
+        # scipy): most of a warm process's start-up. Rebuilding a cached function needs only the
+        # runtime its machine code links to; a compile refreshes the context itself.
+        rtsys.initialize(target_context)
         try:
-            return super().load_overload(sig, target_context)
+            with self._guard_against_spurious_io_errors():
+                return self._load_overload(sig, target_context)
         except Exception as exc:  # noqa: BLE001 - any unreadable file means: recompile
             self._discard(exc)
             return None
