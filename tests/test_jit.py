@@ -344,3 +344,57 @@ def test_packed_arguments_refuse_to_pickle():
 
     with pytest.raises(TypeError, match="does not pickle"):
         pickle.dumps(jit.PackedArgs((np.zeros(2),)))
+
+
+def _compiled_store_bytes(args) -> bytes:
+    """The native form of ``args`` as the compiled store writes it."""
+    import numpy as np
+    from numba.core.registry import cpu_target
+
+    context = cpu_target.target_context
+    size = context.get_abi_sizeof(context.get_value_type(numba.typeof(args)))
+    memory = np.zeros(size, dtype=np.uint8)
+    jit._store(memory.ctypes.data, args)
+    return memory.tobytes()
+
+
+def _packed_bytes(packed) -> bytes:
+    import ctypes
+
+    size = len(_compiled_store_bytes(packed.args))
+    return ctypes.string_at(packed.address, size)
+
+
+@pytest.mark.parametrize("env_id", ["particle_gym/ChainReach-v0", "particle_gym/ChainHold-v0",
+                                    "particle_gym/ChainBounce-v0"])
+@pytest.mark.parametrize("num_envs", [1, 70])
+def test_packed_arguments_written_from_python_match_the_compiled_store(env_id, num_envs):
+    """A PackedArgs of the envs' bundles (the step's and the task's scoring) is written from
+    Python, byte for byte as the compiled store writes it."""
+    import gymnasium as gym
+
+    if num_envs == 1:
+        batch = gym.make(env_id).unwrapped.batch
+    else:
+        batch = gym.make_vec(env_id, num_envs=num_envs,
+                             vectorization_mode="vector_entry_point").unwrapped.batch
+    system = batch.system
+    step_bundle = (system.model, system.state, batch.config, batch.buffers, system.work)
+    _, (score_packed,) = batch.task.scoring(batch)
+    for packed in (jit.PackedArgs(step_bundle), score_packed):
+        assert jit._native_words(packed.args, packed.args_type, [])
+        assert _packed_bytes(packed) == _compiled_store_bytes(packed.args)
+
+
+def test_packed_arguments_with_other_leaves_are_stored_by_the_compiled_store():
+    """A bundle with a leaf the Python writer does not know (a bool, a float32) is stored by
+    the compiled store, and the same bytes come out."""
+    import numpy as np
+
+    strided = np.arange(12.0).reshape(3, 4)[:, ::2]
+    for args in [(np.zeros(3), True, 2.5), (np.float32(1.5), strided)]:
+        assert not jit._native_words(args, numba.typeof(args), [])
+        assert _packed_bytes(jit.PackedArgs(args)) == _compiled_store_bytes(args)
+    args = (strided, (np.arange(3), 7), -0.0)  # nested, non-contiguous: written from Python
+    assert jit._native_words(args, numba.typeof(args), [])
+    assert _packed_bytes(jit.PackedArgs(args)) == _compiled_store_bytes(args)

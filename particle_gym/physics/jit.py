@@ -476,6 +476,33 @@ def _store(address, bundle):
     _store_bundle(address, bundle)
 
 
+def _native_words(value, value_type, words: list) -> bool:
+    """Append to ``words`` the 64-bit words of numba's native form of ``value`` (numba type
+    ``value_type``) and return True, if every leaf of the bundle is an array, a float64 or an
+    int64; else return False (the caller falls back to the compiled :func:`_store`).
+
+    These leaves are 8-byte words with no padding between them, nested tuples are their members
+    in order, and an array is numba's array struct as its unboxing fills it without reference
+    counting (``_nrt=False``): meminfo (null), parent (the array object), nitems, itemsize, data
+    pointer, shape[ndim], strides[ndim] (bytes). tests/test_jit.py compares the result with
+    the compiled store's, bundle by bundle.
+    """
+    if isinstance(value_type, numba.types.BaseTuple):
+        return all(_native_words(member, member_type, words)
+                   for member, member_type in zip(value, value_type.types, strict=True))
+    if isinstance(value_type, numba.types.Array):
+        words += [0, id(value), value.size, value.itemsize, value.ctypes.data,
+                  *value.shape, *value.strides]
+        return True
+    if value_type == numba.types.float64:
+        words.append(int(np.float64(value).view(np.int64)))
+        return True
+    if value_type == numba.types.int64:
+        words.append(int(value))
+        return True
+    return False
+
+
 class PackedArgs:
     """A tuple of arrays and constants (a bundle of named tuples) stored once in numba's native
     form, for an entry point to load with :func:`unpack` instead of unboxing every array at every
@@ -495,8 +522,15 @@ class PackedArgs:
         size = context.get_abi_sizeof(context.get_value_type(self.args_type))
         align = 16
         self._memory = np.zeros(size + align, dtype=np.uint8)
-        self.address = -self._memory.ctypes.data % align + self._memory.ctypes.data
-        _store(self.address, args)
+        start = -self._memory.ctypes.data % align
+        self.address = self._memory.ctypes.data + start
+        # written from Python when the bundle's leaves allow it (no compile for a new bundle
+        # type), else by the compiled store
+        words = []
+        if _native_words(args, self.args_type, words) and 8 * len(words) == size:
+            self._memory[start:start + size].view(np.int64)[:] = words
+        else:
+            _store(self.address, args)
 
     def __reduce__(self):
         raise TypeError("PackedArgs holds memory addresses and does not pickle")
