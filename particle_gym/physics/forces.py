@@ -24,10 +24,20 @@ from typing import NamedTuple
 
 import numpy as np
 from numba import literally
+from numba.core.extending import overload
 
 from particle_gym.physics.collisions import hold_on_walls
-from particle_gym.physics.jit import LANE_FLAGS, kernel
-from particle_gym.physics.model import Attractors, Drag, Gravity, Springs, Walls, Winds
+from particle_gym.physics.jit import INNER, LANE_FLAGS, kernel
+from particle_gym.physics.model import (
+    Attractors,
+    Drag,
+    Gravity,
+    NoAttractors,
+    NoWinds,
+    Springs,
+    Walls,
+    Winds,
+)
 
 
 class Dynamics(NamedTuple):
@@ -164,6 +174,62 @@ def add_winds(winds, t, f, tmp, width, dim):
                     f[i, k, lane] += winds.base[w, k] + winds.amplitude[w, k] * s_t[lane]
 
 
+# --- the forces a model may not have: nothing compiled when it has none -----------------------
+#
+# A model without attractors or winds holds a ``NoAttractors`` or ``NoWinds`` bundle (zero rows,
+# its own type). The functions below dispatch on that type when a caller is compiled: for such a
+# bundle they are empty (the force adds nothing, the potential and the work are zero), and the
+# loops above are never typed or compiled.
+
+
+def attractor_forces(attractors, mass, x, f, tmp, width, dim):
+    """f += the attractors' forces (:func:`add_attractors`). Compiled code only."""
+    raise TypeError("attractor_forces is called from compiled code only")
+
+
+def wind_forces(winds, t, f, tmp, width, dim):
+    """f += the winds' forces (:func:`add_winds`). Compiled code only."""
+    raise TypeError("wind_forces is called from compiled code only")
+
+
+def attractor_energy(attractors, particles, x):
+    """The attractors' potential (J) of one system (:func:`attractor_potential`). Compiled
+    code only."""
+    raise TypeError("attractor_energy is called from compiled code only")
+
+
+_CHOOSE = dict(jit_options=dict(LANE_FLAGS, **INNER), prefer_literal=True)
+
+
+@overload(attractor_forces, **_CHOOSE)
+def _attractor_forces(attractors, mass, x, f, tmp, width, dim):
+    if attractors.instance_class is NoAttractors:
+        return lambda attractors, mass, x, f, tmp, width, dim: None
+
+    def forces(attractors, mass, x, f, tmp, width, dim):
+        add_attractors(attractors, mass, x, f, tmp, width, dim)
+
+    return forces
+
+
+@overload(wind_forces, **_CHOOSE)
+def _wind_forces(winds, t, f, tmp, width, dim):
+    if winds.instance_class is NoWinds:
+        return lambda winds, t, f, tmp, width, dim: None
+
+    def forces(winds, t, f, tmp, width, dim):
+        add_winds(winds, t, f, tmp, width, dim)
+
+    return forces
+
+
+@overload(attractor_energy, **_CHOOSE)
+def _attractor_energy(attractors, particles, x):
+    if attractors.instance_class is NoAttractors:
+        return lambda attractors, particles, x: 0.0
+    return lambda attractors, particles, x: attractor_potential(attractors, particles, x)
+
+
 @kernel(forceinline=True, **LANE_FLAGS)
 def accelerations(dyn, x, v, t, ctrl, f, a, tmp, width, dim):
     """Derivative evaluation for a block (the handout's derivEval): clear the force accumulators
@@ -186,15 +252,13 @@ def accelerations(dyn, x, v, t, ctrl, f, a, tmp, width, dim):
                 f[i, k, lane] = ctrl[i, k, lane]
     # 2. every force object adds its contribution. The chain's forces are compiled in; the
     # attractors and winds, which the stock chain scenes do not have, are functions of their own
-    # called only when the model has some: compiled into every caller of this function they
-    # made a large part of a cold compile (docs/benchmarks.md, "Start-up").
+    # (compiled into every caller of this function they made a large part of a cold compile,
+    # docs/benchmarks.md, "Start-up"), and not compiled at all for a model without them
     add_gravity(dyn.gravity, dyn.mass, f, width, dim)
     add_drag(dyn.drag, v, f, width, dim)
     add_springs(dyn.springs, x, v, f, width, dim)
-    if dyn.attractors.strength.shape[0] > 0:
-        add_attractors(dyn.attractors, dyn.mass, x, f, tmp, width, dim)
-    if dyn.winds.angular_frequency.shape[0] > 0:
-        add_winds(dyn.winds, t, f, tmp, width, dim)
+    attractor_forces(dyn.attractors, dyn.mass, x, f, tmp, width, dim)
+    wind_forces(dyn.winds, t, f, tmp, width, dim)
     # 3. gather: dv/dt = f/m (dx/dt = v needs no copy)
     inv_mass = dyn.inv_mass
     for i in range(n):
@@ -255,5 +319,5 @@ def energy(model, x, v, out):
             kinetic += 0.5 * model.particles.mass[i] * v[i, k] ** 2
     out[0] = kinetic
     out[1] = (gravity_potential(model.gravity, model.particles, x)
-              + attractor_potential(model.attractors, model.particles, x))
+              + attractor_energy(model.attractors, model.particles, x))
     out[2] = spring_energy(model.springs, x)

@@ -116,6 +116,21 @@ class Winds(NamedTuple):
     phase: np.ndarray
 
 
+class NoAttractors(Attractors):
+    """The attractors of a model that has none: an :class:`Attractors` with zero rows whose
+    type tells the compiler so; no attractor loop is compiled for it
+    (``forces.attractor_forces``)."""
+
+    __slots__ = ()
+
+
+class NoWinds(Winds):
+    """The winds of a model that has none: a :class:`Winds` with zero rows whose type tells the
+    compiler so; no wind loop is compiled for it (``forces.wind_forces``)."""
+
+    __slots__ = ()
+
+
 class Walls(NamedTuple):
     """Point-plane walls (handout, "Bouncing off the walls").
 
@@ -137,7 +152,8 @@ class Model(NamedTuple):
     """Static description of a particle system; no step mutates it (its arrays are read-only).
 
     ``n`` particles in d = 2 or 3 dimensions, SI units. A bundle has zero rows when the scene has
-    no object of its kind.
+    no object of its kind; a model without attractors or winds holds a :class:`NoAttractors` or
+    :class:`NoWinds`, so that their loops are not compiled for it.
     """
 
     particles: Particles
@@ -362,9 +378,11 @@ class ModelBuilder:
             springs=_bundle(
                 Springs, np.array([s[:2] for s in sp], dtype=np.int64).reshape(len(sp), 2),
                 column(sp, 2), column(sp, 3), column(sp, 4)),
-            attractors=_bundle(Attractors, rows([a[0] for a in self._attractors], d),
+            attractors=_bundle(Attractors if self._attractors else NoAttractors,
+                               rows([a[0] for a in self._attractors], d),
                                column(self._attractors, 1), column(self._attractors, 2)),
-            winds=_bundle(Winds, rows([w[0] for w in self._winds], d),
+            winds=_bundle(Winds if self._winds else NoWinds,
+                          rows([w[0] for w in self._winds], d),
                           rows([w[1] for w in self._winds], d), column(self._winds, 2),
                           column(self._winds, 3)),
             walls=_bundle(Walls, rows([w[0] for w in self._walls], d),
