@@ -20,7 +20,7 @@ REACH = "particle_gym/ChainReach-v0"
 
 # a later process: make, reset, step; print numba's cache hits and misses of the env step,
 # whether numba's compiler registries were imported (a compile needs them, loading does not) and
-# how many specialisations of the loops of forces the chain does not have were compiled
+# how many specialisations of the attractor loop (the chain has no attractors) were compiled
 LATER_PROCESS = r"""
 import json, logging, sys
 import gymnasium as gym
@@ -38,8 +38,7 @@ print(json.dumps({"hits": sum(step.env_step._cache_hits.values()),
                   "misses": sum(step.env_step._cache_misses.values()),
                   "notices": len(notices),
                   "compiler registries": "numba.np.linalg" in sys.modules,
-                  "unused force loops": len(forces.add_attractors.overloads)
-                                        + len(forces.add_winds.overloads)}))
+                  "attractor loops": len(forces.add_attractors.overloads)}))
 """
 
 
@@ -83,7 +82,7 @@ def test_a_later_process_loads_what_the_command_compiled(tmp_path):
     assert later.returncode == 0, later.stderr
     stats = json.loads(later.stdout.splitlines()[-1])
     assert stats == {"hits": 1, "misses": 0, "notices": 0, "compiler registries": False,
-                     "unused force loops": 0}
+                     "attractor loops": 0}
 
 
 @pytest.mark.slow
@@ -95,4 +94,4 @@ def test_without_the_command_a_cold_process_compiles_and_says_so(tmp_path):
     stats = json.loads(cold.stdout.splitlines()[-1])
     assert stats["hits"] == 0 and stats["misses"] == 1 and stats["notices"] == 1
     assert stats["compiler registries"]
-    assert stats["unused force loops"] == 0  # the chain has no attractors or winds
+    assert stats["attractor loops"] == 0  # the chain has no attractors

@@ -265,18 +265,15 @@ def test_model_is_frozen_and_steps_do_not_mutate_it():
     assert not np.array_equal(system.x[0], model.initial_position)
 
 
-def test_a_model_without_attractors_or_winds_says_so_in_its_types():
-    """No attractors (winds): the bundle is a NoAttractors (NoWinds), an Attractors (Winds)
-    with zero rows, whose type keeps their loops out of the compile; with some, a plain one."""
-    from particle_gym.physics.model import Attractors, NoAttractors, NoWinds, Winds
+def test_a_model_without_attractors_says_so_in_its_type():
+    """No attractors: the bundle is a NoAttractors, an Attractors with zero rows, whose type
+    keeps the attractor loops out of the compile; with some, a plain Attractors."""
+    from particle_gym.physics.model import Attractors, NoAttractors
 
     b = ModelBuilder(dim=2)
     b.add_particle([0.0, 1.0], mass=1.0)
     bare = b.finalize()
     assert type(bare.attractors) is NoAttractors and isinstance(bare.attractors, Attractors)
-    assert type(bare.winds) is NoWinds and isinstance(bare.winds, Winds)
-    assert bare.attractors.strength.shape == (0,) and bare.winds.base.shape == (0, 2)
+    assert bare.attractors.strength.shape == (0,) and bare.attractors.center.shape == (0, 2)
     b.add_attractor([0.0, 0.0], 1.0)
-    b.add_wind([1.0, 0.0], [0.5, 0.0], 1.0)
-    full = b.finalize()
-    assert type(full.attractors) is Attractors and type(full.winds) is Winds
+    assert type(b.finalize().attractors) is Attractors

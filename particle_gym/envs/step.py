@@ -29,12 +29,10 @@ from typing import NamedTuple
 
 import numpy as np
 from numba import literally
-from numba.core.extending import overload
 
 from particle_gym.physics.forces import energy
-from particle_gym.physics.jit import INNER, LANE_FLAGS, kernel, unpack
+from particle_gym.physics.jit import LANE_FLAGS, kernel, unpack
 from particle_gym.physics.lanes import Stepping, advance_block, finite_and_slower_than
-from particle_gym.physics.model import NoWinds
 
 # m/s: velocity components smaller than this are set to zero after an env step; far below any
 # physical speed, above where its square (in the energy) turns subnormal (1e-154)
@@ -108,21 +106,8 @@ def all_finite(a):
     return True
 
 
-def wind_work(winds, t0, t1, x, x_before):
-    """J, the work of the uniform winds on one system over [t0, t1] (:func:`winds_work`; zero,
-    and nothing compiled, for a model without winds). Compiled code only."""
-    raise TypeError("wind_work is called from compiled code only")
-
-
-@overload(wind_work, jit_options=dict(LANE_FLAGS, **INNER), prefer_literal=True)
-def _wind_work(winds, t0, t1, x, x_before):
-    if winds.instance_class is NoWinds:
-        return lambda winds, t0, t1, x, x_before: 0.0
-    return lambda winds, t0, t1, x, x_before: winds_work(winds, t0, t1, x, x_before)
-
-
 @kernel(inline="always", **LANE_FLAGS)
-def winds_work(winds, t0, t1, x, x_before):
+def wind_work(winds, t0, t1, x, x_before):
     """J, the work of the uniform winds on one system over [t0, t1] (trapezoid in time):
     (F_w(t0) + F_w(t1))/2 . sum_i (x_i - x_before_i)."""
     work = 0.0

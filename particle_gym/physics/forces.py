@@ -33,7 +33,6 @@ from particle_gym.physics.model import (
     Drag,
     Gravity,
     NoAttractors,
-    NoWinds,
     Springs,
     Walls,
     Winds,
@@ -174,22 +173,18 @@ def add_winds(winds, t, f, tmp, width, dim):
                     f[i, k, lane] += winds.base[w, k] + winds.amplitude[w, k] * s_t[lane]
 
 
-# --- the forces a model may not have: nothing compiled when it has none -----------------------
+# --- attractors: nothing compiled for a model without them ------------------------------------
 #
-# A model without attractors or winds holds a ``NoAttractors`` or ``NoWinds`` bundle (zero rows,
-# its own type). The functions below dispatch on that type when a caller is compiled: for such a
-# bundle they are empty (the force adds nothing, the potential and the work are zero), and the
-# loops above are never typed or compiled.
+# A model without attractors holds a ``NoAttractors`` bundle (zero rows, its own type). The two
+# functions below dispatch on that type when a caller is compiled: for such a bundle they are
+# empty (no force, zero potential), and the attractor loops are never typed or compiled. (Winds
+# are not treated so: ChainHold-v0 has them, and a type of its own for a model without winds
+# would give it a compiled step of its own instead of the one the other stock tasks share.)
 
 
 def attractor_forces(attractors, mass, x, f, tmp, width, dim):
     """f += the attractors' forces (:func:`add_attractors`). Compiled code only."""
     raise TypeError("attractor_forces is called from compiled code only")
-
-
-def wind_forces(winds, t, f, tmp, width, dim):
-    """f += the winds' forces (:func:`add_winds`). Compiled code only."""
-    raise TypeError("wind_forces is called from compiled code only")
 
 
 def attractor_energy(attractors, particles, x):
@@ -208,17 +203,6 @@ def _attractor_forces(attractors, mass, x, f, tmp, width, dim):
 
     def forces(attractors, mass, x, f, tmp, width, dim):
         add_attractors(attractors, mass, x, f, tmp, width, dim)
-
-    return forces
-
-
-@overload(wind_forces, **_CHOOSE)
-def _wind_forces(winds, t, f, tmp, width, dim):
-    if winds.instance_class is NoWinds:
-        return lambda winds, t, f, tmp, width, dim: None
-
-    def forces(winds, t, f, tmp, width, dim):
-        add_winds(winds, t, f, tmp, width, dim)
 
     return forces
 
@@ -251,14 +235,16 @@ def accelerations(dyn, x, v, t, ctrl, f, a, tmp, width, dim):
             for lane in range(width):
                 f[i, k, lane] = ctrl[i, k, lane]
     # 2. every force object adds its contribution. The chain's forces are compiled in; the
-    # attractors and winds, which the stock chain scenes do not have, are functions of their own
-    # (compiled into every caller of this function they made a large part of a cold compile,
-    # docs/benchmarks.md, "Start-up"), and not compiled at all for a model without them
+    # attractors and winds, which most scenes do not have, are functions of their own (compiled
+    # into every caller of this function they made a large part of a cold compile,
+    # docs/benchmarks.md, "Start-up"): the winds' called only when the model has some, the
+    # attractors' not even compiled for a model without them
     add_gravity(dyn.gravity, dyn.mass, f, width, dim)
     add_drag(dyn.drag, v, f, width, dim)
     add_springs(dyn.springs, x, v, f, width, dim)
     attractor_forces(dyn.attractors, dyn.mass, x, f, tmp, width, dim)
-    wind_forces(dyn.winds, t, f, tmp, width, dim)
+    if dyn.winds.angular_frequency.shape[0] > 0:
+        add_winds(dyn.winds, t, f, tmp, width, dim)
     # 3. gather: dv/dt = f/m (dx/dt = v needs no copy)
     inv_mass = dyn.inv_mass
     for i in range(n):

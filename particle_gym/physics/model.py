@@ -124,13 +124,6 @@ class NoAttractors(Attractors):
     __slots__ = ()
 
 
-class NoWinds(Winds):
-    """The winds of a model that has none: a :class:`Winds` with zero rows whose type tells the
-    compiler so; no wind loop is compiled for it (``forces.wind_forces``)."""
-
-    __slots__ = ()
-
-
 class Walls(NamedTuple):
     """Point-plane walls (handout, "Bouncing off the walls").
 
@@ -152,8 +145,8 @@ class Model(NamedTuple):
     """Static description of a particle system; no step mutates it (its arrays are read-only).
 
     ``n`` particles in d = 2 or 3 dimensions, SI units. A bundle has zero rows when the scene has
-    no object of its kind; a model without attractors or winds holds a :class:`NoAttractors` or
-    :class:`NoWinds`, so that their loops are not compiled for it.
+    no object of its kind; a model without attractors holds a :class:`NoAttractors`, so that
+    their loop is not compiled for it.
     """
 
     particles: Particles
@@ -381,8 +374,7 @@ class ModelBuilder:
             attractors=_bundle(Attractors if self._attractors else NoAttractors,
                                rows([a[0] for a in self._attractors], d),
                                column(self._attractors, 1), column(self._attractors, 2)),
-            winds=_bundle(Winds if self._winds else NoWinds,
-                          rows([w[0] for w in self._winds], d),
+            winds=_bundle(Winds, rows([w[0] for w in self._winds], d),
                           rows([w[1] for w in self._winds], d), column(self._winds, 2),
                           column(self._winds, 3)),
             walls=_bundle(Walls, rows([w[0] for w in self._walls], d),
