@@ -200,11 +200,8 @@ _CHOOSE = dict(jit_options=dict(LANE_FLAGS, **INNER), prefer_literal=True)
 def _attractor_forces(attractors, mass, x, f, tmp, width, dim):
     if attractors.instance_class is NoAttractors:
         return lambda attractors, mass, x, f, tmp, width, dim: None
-
-    def forces(attractors, mass, x, f, tmp, width, dim):
-        add_attractors(attractors, mass, x, f, tmp, width, dim)
-
-    return forces
+    return lambda attractors, mass, x, f, tmp, width, dim: add_attractors(
+        attractors, mass, x, f, tmp, width, dim)
 
 
 @overload(attractor_energy, **_CHOOSE)
