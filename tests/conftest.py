@@ -1,11 +1,28 @@
-"""Shared test fixtures: a seeded random generator and a factory for chain scenes."""
+"""Shared test fixtures: a seeded random generator and a factory for chain scenes; the number of
+pytest-xdist workers."""
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 import pytest
 
 from particle_gym.physics import ModelBuilder
+from particle_gym.physics.threads import available_cores
+
+# `-n auto` (pyproject.toml): a worker per core this process may use, at most this many. Each
+# worker is a process that imports numba, torch and gymnasium and compiles its own scenes, so
+# beyond a few the memory grows while the longest test file still sets the run's length.
+MAX_AUTO_WORKERS = 8
+
+
+def pytest_xdist_auto_num_workers(config) -> int:
+    """pytest-xdist's worker count for ``-n auto`` (``PYTEST_XDIST_AUTO_NUM_WORKERS`` wins)."""
+    requested = os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS")
+    if requested:
+        return int(requested)
+    return min(available_cores(), MAX_AUTO_WORKERS)
 
 
 @pytest.fixture
