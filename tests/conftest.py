@@ -1,5 +1,5 @@
 """Shared test fixtures: a seeded random generator and a factory for chain scenes; the number of
-pytest-xdist workers."""
+pytest-xdist workers (capped)."""
 
 from __future__ import annotations
 
@@ -9,20 +9,20 @@ import numpy as np
 import pytest
 
 from particle_gym.physics import ModelBuilder
-from particle_gym.physics.threads import available_cores
 
-# `-n auto` (pyproject.toml): a worker per core this process may use, at most this many. Each
-# worker is a process that imports numba, torch and gymnasium and compiles its own scenes, so
-# beyond a few the memory grows while the longest test file still sets the run's length.
+# `-n auto` (pyproject.toml): pytest-xdist's worker per core, at most this many. Each worker is
+# a process that imports numba, torch and gymnasium and compiles its own scenes, so beyond a few
+# the memory grows while the longest test file still sets the run's length.
 MAX_AUTO_WORKERS = 8
 
 
-def pytest_xdist_auto_num_workers(config) -> int:
-    """pytest-xdist's worker count for ``-n auto`` (``PYTEST_XDIST_AUTO_NUM_WORKERS`` wins)."""
-    requested = os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS")
-    if requested:
-        return int(requested)
-    return min(available_cores(), MAX_AUTO_WORKERS)
+@pytest.hookimpl(hookwrapper=True)
+def pytest_xdist_auto_num_workers(config):
+    """pytest-xdist's own count for ``-n auto``, capped at MAX_AUTO_WORKERS unless
+    ``PYTEST_XDIST_AUTO_NUM_WORKERS`` asks for a number."""
+    outcome = yield
+    if not os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS"):
+        outcome.force_result(min(outcome.get_result(), MAX_AUTO_WORKERS))
 
 
 @pytest.fixture
