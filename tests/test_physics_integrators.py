@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem
+from particle_gym.physics import INTEGRATORS, ModelBuilder, ParticleSystem, lanes
 from particle_gym.physics.lanes import LANE_WIDTH, lane_width
 
 # ------------------------------------------------------------------------------------------------
@@ -204,6 +204,29 @@ def test_deriv_eval_is_v_and_f_over_m_and_leaves_state_alone(chain_builder, rng)
     expected = (amp[None] * (math.sin(w * 0.3 + p) - math.sin(w * 1.1 + p))
                 / system.model.particle_mass[:, None])
     np.testing.assert_allclose(diff, expected.ravel(), rtol=1e-10, atol=1e-13)
+
+
+def test_deriv_eval_is_bound_once_and_follows_a_replaced_control(chain_builder, monkeypatch):
+    """After the first call, a derivative evaluation calls the compiled entry point directly
+    (numba's dispatch from Python retypes the function at every call to learn that d is
+    compiled in); a control array put in place of the old one is the one used."""
+    system = interface_system(chain_builder, 2)
+    y = system.get_state()[0]
+    first = system.deriv_eval(y, 0.3)
+
+    def no_dispatch(*args, **kwargs):
+        raise AssertionError("deriv_eval went through numba's dispatcher")
+
+    monkeypatch.setattr(type(lanes.batch_accelerations), "_compile_for_args", no_dispatch)
+    np.testing.assert_array_equal(system.deriv_eval(y, 0.3), first)
+    monkeypatch.undo()
+    half = system.dim // 2
+    push = np.zeros_like(system.control)
+    push[0, 2, 1] = 0.5  # N, on particle 2 along y
+    system.control = system.control + push
+    dv = system.deriv_eval(y, 0.3)[half:] - first[half:]
+    expected = (push[0] / system.model.particle_mass[:, None]).ravel()
+    np.testing.assert_allclose(dv, expected, rtol=1e-12, atol=1e-15)
 
 
 def test_euler_and_rk4_written_on_the_interface_equal_step(chain_builder):

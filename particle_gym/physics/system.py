@@ -96,6 +96,8 @@ class ParticleSystem:
         # where deriv_eval and forces evaluate: x, v (num_envs, n, d), t (num_envs,)
         self._eval_x, self._eval_v, self._eval_t = (np.zeros(shape), np.zeros(shape),
                                                     np.zeros(self.num_envs))
+        self._forces_call = None  # the compiled derivative evaluation, bound at the first call
+        self._forces_control = None
         self._advance = None  # the compiled step, bound at the first ``step``
         self._run_advance = None
         self._bound_state = None
@@ -105,6 +107,7 @@ class ParticleSystem:
         state = self.__dict__.copy()
         state["_advance"] = state["_run_advance"] = None  # compiled entry points do not pickle
         state["_bound_state"] = None
+        state["_forces_call"] = state["_forces_control"] = None
         return state
 
     @property
@@ -162,13 +165,27 @@ class ParticleSystem:
         current ``control``. Returns an internal buffer (valid until the next call)."""
         # copied into buffers of the state's own types, so that one compiled specialisation
         # serves every call (a read-only or strided argument would compile another)
-        x_eval, v_eval, t_eval = self._eval_x, self._eval_v, self._eval_t
-        x_eval[...] = self.x if x is None else x
-        v_eval[...] = self.v if v is None else v
-        t_eval[...] = self.t if t is None else t
-        lanes.batch_accelerations(self.model, lanes.State(x_eval, v_eval, t_eval, self.control),
-                                  self._force, self._accel, self.model.dim)
+        self._eval_x[...] = self.x if x is None else x
+        self._eval_v[...] = self.v if v is None else v
+        self._eval_t[...] = self.t if t is None else t
+        call = self._forces_call
+        if call is None or self._forces_control is not self.control:
+            call = self._bind_forces()
+        call()
         return self._force
+
+    def _bind_forces(self):
+        """The compiled derivative evaluation with its arguments bound (``jit.bind``): called
+        through the dispatcher, each call would resolve the model's types again and, since d is
+        compiled in (``numba.literally``), retype the function to find that out. Bound again if
+        ``control`` was replaced."""
+        state = lanes.State(self._eval_x, self._eval_v, self._eval_t, self.control)
+        args = (self.model, state, self._force, self._accel, self.model.dim)
+        entry = bind(lanes.batch_accelerations, args, literal_args=(4,),
+                     what=f"the derivative evaluation, dim={self.model.dim}")
+        self._forces_call = functools.partial(entry, *args)
+        self._forces_control = self.control
+        return self._forces_call
 
     # --- the package's own integrators -----------------------------------------------------------
 
