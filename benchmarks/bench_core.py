@@ -213,8 +213,6 @@ class NumpySystem:
         self.end_a[self.ia, np.arange(s)] = 1.0
         self.end_b = np.zeros((n, s))
         self.end_b[self.ib, np.arange(s)] = 1.0
-        # implicit Euler filters the held particles' motion for a chain's matrix only
-        self.chain = s == 0 or int(np.abs(self.ia - self.ib).max()) <= 1
         self.wall_point = np.array(model.wall_point)
         self.wall_normal = np.array(model.wall_normal)
         self.wall_restitution = np.array(model.wall_restitution)
@@ -457,7 +455,7 @@ class NumpySystem:
         With D = end_a - end_b (n, n_springs) the matrix is M + h k_drag I + sum_s D_s D_s^T (x)
         (h C_s + h^2 K_s) and h^2 df/dx v0 = -h^2 D (K_s (v_a - v_b)).
 
-        With held pairs (a chain's matrix only) the step is solved free first; each held
+        With held pairs the step is solved free first; each held
         particle the solution moves into its wall, (v0 + dv) . N < 0, then has its block row
         and column projected with S = I - N N^T and N N^T added to its diagonal block,
         rhs_i <- S rhs_i, and the system is solved again (its dv stays in the plane), until the
@@ -465,7 +463,7 @@ class NumpySystem:
         """
         a_mat, rhs = self.implicit_system(x, v, t, ctrl, h)
         dv = self.solve(a_mat, rhs)
-        if self.chain and held is not None and held.any():
+        if held is not None and held.any():
             filtered = np.zeros(held.shape, dtype=bool)  # (n_walls, num_envs, n)
             for _ in range(held.size):
                 added = np.stack([(held[w] != 0.0) & (self.along(v + dv, w) < 0.0)

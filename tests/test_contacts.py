@@ -212,6 +212,36 @@ def test_implicit_euler_with_stiff_springs_between_walls(stiffness):
     assert impacts > 100 and resting > 1000  # it did bounce and lie on the walls
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_implicit_euler_keeps_a_braced_chain_on_the_floor_inside_the_solve(dim):
+    """A spring graph that is not a chain (each particle also tied to the one after next, so
+    the matrix is banded, not block-tridiagonal) lying on the floor, pushed about at random:
+    implicit Euler keeps its held particles on the floor inside the banded solve as it does a
+    chain's, so the last line of defence never fires and no particle sinks."""
+    n = 6
+    b = ModelBuilder(dim=dim)
+    for i in range(n):
+        b.add_particle(np.eye(dim)[0] * (0.2 * i - 0.5) + np.eye(dim)[1] * 0.05, 0.1)
+    for i in range(n - 1):
+        b.add_spring(i, i + 1, stiffness=200.0, damping=0.5, rest_length=0.2)
+    for i in range(n - 2):
+        b.add_spring(i, i + 2, stiffness=100.0, damping=0.5, rest_length=0.4)
+    b.add_gravity(-9.81 * np.eye(dim)[1])
+    lower = np.full(dim, -1.0)
+    lower[1] = 0.0
+    b.add_box(lower, np.full(dim, 1.0), restitution=0.8)
+    system = ParticleSystem(b.finalize(), 4, "implicit_euler", parallel=False)
+    rng = np.random.default_rng(3)
+    resting = 0
+    for _ in range(500):
+        system.control[:] = rng.uniform(-0.3, 0.3, system.control.shape)
+        system.step(0.01, 2)
+        assert system.fixes.sum() == 0 and system.healthy.all()
+        assert system.x[..., 1].min() >= -1e-9
+        resting += int((system.contacts - system.impacts).sum())
+    assert resting > 1000  # it lay on the floor
+
+
 @pytest.mark.parametrize(("rest_speed", "impacts"), [(REST_SPEED, 0), (0.5, 8)])
 def test_env_rest_speed_decides_between_bounce_and_rest(rest_speed, impacts):
     """The straight chain of ChainReach-v0 (4 particles, springs at rest length) dropped from 3 cm

@@ -91,18 +91,23 @@ def implicit_euler_from_python(dyn, lanes, h, scratch, width, dim):
     implicit_euler(dyn, lanes, h, scratch, numba.literally(width), numba.literally(dim))
 
 
-def implicit_step(model, x, v, h, band, t=0.4):
+def implicit_step(model, x, v, h, band, t=0.4, held=None):
     """One ``physics.implicit.implicit_euler`` substep from (x, v) with the matrix stored for
-    block bandwidth ``band`` (any band >= the spring graph's gives the same solve)."""
+    block bandwidth ``band`` (any band >= the spring graph's gives the same solve); ``held``
+    (n_walls, n) 1.0 for the pairs (wall, particle) the walls hold (default none)."""
     n, d = x.shape
     work, _ = new_work(1, n, d, "rk4", model.spring_ij)
-    implicit = new_implicit_scratch(1, n, d, band)
+    implicit = new_implicit_scratch(1, n, d, band, model.num_walls)
     scratch = work.block_scratch(0)._replace(implicit=implicit._replace(
         **{f: getattr(implicit, f)[0] for f in implicit._fields if f != "bandwidth"}))
     one = Lanes(x.reshape(n, d, 1).copy(), v.reshape(n, d, 1).copy(), np.zeros((n, d, 1)),
                 np.array([t]), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64),
                 np.zeros(1, dtype=np.int64))
-    implicit_euler_from_python(Dynamics.of(model), one, float(h), scratch, 1, d)
+    dyn = Dynamics.of(model)
+    if held is not None:
+        dyn = Dynamics.of(model, held.reshape(*held.shape, 1).astype(np.float64),
+                          np.array([int(held.sum())] + [0] * (2 * held.size)))
+    implicit_euler_from_python(dyn, one, float(h), scratch, 1, d)
     return one.x.reshape(n, d), one.v.reshape(n, d)
 
 
@@ -140,6 +145,52 @@ def test_chain_block_thomas_equals_the_banded_cholesky(rng, dim):
     x_band, v_band = implicit_step(model, x, v, 0.3, 2)
     np.testing.assert_allclose(v_chain, v_band, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(x_chain, x_band, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_filtered_solve_is_the_same_in_either_storage(rng, dim):
+    """Held particles kept on the floor inside the solve (Baraff & Witkin's filtering): the
+    band's filter (any spring graph) gives the chain's block-Thomas filter; both keep the held
+    particles that the free solve moves into the floor in its plane (v_y = 0, y = 0), move no
+    held particle into it, and let one that is pulled up leave."""
+    n = 6
+    b = ModelBuilder(dim=dim)
+    x = np.zeros((n, dim))
+    x[:, 0] = np.arange(n) * 0.3 - 0.75
+    x[:, 1] = [0.0, 0.0, 0.2, 0.0, 0.0, 0.4]  # particles 0, 1, 3, 4 on the floor (y = 0)
+    v = np.zeros((n, dim))
+    v[:, 0] = rng.normal(0.0, 1.0, n)  # sliding along the floor
+    v[[2, 5], 1] = rng.normal(0.0, 1.0, 2)
+    v[4, 1] = 3.0  # leaving the floor
+    for i in range(n):
+        b.add_particle(x[i], rng.uniform(0.1, 0.5), v[i])
+    for i in range(n - 1):
+        b.add_spring(i, i + 1, stiffness=rng.uniform(20.0, 50.0), damping=0.2,
+                     rest_length=float(np.linalg.norm(x[i + 1] - x[i])))
+    b.add_gravity([0.0, -9.81] + [0.0] * (dim - 2))
+    b.add_drag(0.1)
+    lower = np.full(dim, -2.0)
+    lower[1] = 0.0
+    b.add_box(lower, np.full(dim, 2.0), restitution=0.5)
+    model = b.finalize()
+    floor = int(np.flatnonzero(model.wall_normal[:, 1] == 1.0)[0])  # the plane y = 0
+    on_floor = x[:, 1] == 0.0
+    held = np.zeros((model.num_walls, n))
+    held[floor, on_floor] = 1.0
+    h = 0.05
+    _, v_free = implicit_step(model, x, v, h, 1)
+    into = on_floor & (v_free[:, 1] < 0.0)
+    assert into.sum() >= 2  # the free solve moves these into the floor
+    x_chain, v_chain = implicit_step(model, x, v, h, 1, held=held)
+    np.testing.assert_array_equal(v_chain[into, 1], 0.0)
+    np.testing.assert_array_equal(x_chain[into, 1], 0.0)
+    assert np.all(v_chain[on_floor, 1] >= 0.0)
+    assert v_chain[4, 1] > 0.0 and x_chain[4, 1] > 0.0  # pulled off the floor
+    for band in (2, 3):
+        x_band, v_band = implicit_step(model, x, v, h, band, held=held)
+        np.testing.assert_allclose(v_band, v_chain, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(x_band, x_chain, rtol=0, atol=1e-13)
+        assert np.all(np.abs(v_band[into, 1]) <= 1e-15)
 
 
 def test_implicit_euler_is_first_order():

@@ -9,6 +9,8 @@ and control have none; the attractor's is left out (its force is explicit, in f0
 symmetric positive definite for every state, so the solve never fails and no step size is
 unstable. A chain (every spring between neighbours i, i + 1) gives a block-tridiagonal matrix,
 solved in O(n) by block Thomas; any other spring graph of block bandwidth b a banded Cholesky.
+Particles that walls hold are kept on their planes inside the solve, in either storage
+(Baraff & Witkin's constraints by filtering, their section 5: :func:`implicit_euler`).
 
 The system is a block of one lane (``lanes.x`` (n, d, 1)); ``scratch.implicit`` is an
 :class:`ImplicitScratch`.
@@ -37,8 +39,9 @@ class ImplicitScratch(NamedTuple):
             (band[k, R] = A[R, R - k]); (1, 1) and unused for a chain.
         diag_saved, rhs_saved: (d, n, d) and (n, d), a chain's diagonal blocks and right-hand
             side kept across the free solve when walls hold particles (the solve overwrites them).
-        constrained: (n_walls, n) 1.0 for a held pair (i, w) that a chain's filtered solve
-            keeps on its wall in this substep (:func:`add_constraints`).
+        band_saved: the shape of ``band``, any other graph's band kept likewise.
+        constrained: (n_walls, n) 1.0 for a held pair (i, w) that the filtered solve keeps on
+            its wall in this substep (:func:`add_constraints`).
         bandwidth: b = max |i - j| over the springs (0 without springs; <= 1 is a chain).
     """
 
@@ -49,6 +52,7 @@ class ImplicitScratch(NamedTuple):
     band: np.ndarray
     diag_saved: np.ndarray
     rhs_saved: np.ndarray
+    band_saved: np.ndarray
     constrained: np.ndarray
     bandwidth: int
 
@@ -67,7 +71,8 @@ def new_implicit_scratch(blocks: int, n: int, d: int, bandwidth: int,
     return ImplicitScratch(np.zeros((blocks, n, d)), np.zeros((blocks, n, d)),
                            np.zeros((blocks, d, n, d)), np.zeros((blocks, d, n, d)),
                            np.zeros((blocks, *band)), np.zeros((blocks, d, n, d)),
-                           np.zeros((blocks, n, d)), np.zeros((blocks, num_walls, n)), bandwidth)
+                           np.zeros((blocks, n, d)), np.zeros((blocks, *band)),
+                           np.zeros((blocks, num_walls, n)), bandwidth)
 
 
 @kernel(inline="always", **LANE_FLAGS)
@@ -326,31 +331,130 @@ def constrain_to_walls(dyn, constrained, work, n, d):
                 work.rhs[i, k] -= normal[w, k] * s
 
 
+@kernel(inline="always", **LANE_FLAGS)
+def band_entry(bnd, row, col):
+    """A[row, col] of the symmetric matrix whose lower band ``bnd`` holds (band[k, R] =
+    A[R, R - k]); the entry must lie within the band."""
+    if row >= col:
+        return bnd[row - col, row]
+    return bnd[col - row, col]
+
+
+@kernel(**LANE_FLAGS)
+def constrain_band_to_walls(dyn, constrained, work, n, d):
+    """:func:`constrain_to_walls` for any other spring graph's banded matrix (lower band
+    ``work.band``, half-bandwidth p = d (b + 1) - 1).
+
+    For a marked pair (i, w) let e be the n d vector that is N_w on block i and 0 elsewhere,
+    S = I - e e^T and u = A e (``work.g``; nonzero on blocks i - b .. i + b only). Then
+    S A S + e e^T = A - e u^T - u e^T + (e^T u + 1) e e^T: only entries in block row or column i
+    change, all within the band, so the matrix keeps its band and stays symmetric positive
+    definite; rhs_i <- (I - N N^T) rhs_i."""
+    normal = dyn.walls.normal
+    bnd = work.band
+    p = d * (work.bandwidth + 1) - 1
+    size = n * d
+    u = work.g.reshape(size)
+    for w in range(normal.shape[0]):
+        for i in range(n):
+            if constrained[w, i] == 0.0:
+                continue
+            first = i * d  # block i's rows and columns: first .. first + d - 1
+            lo = max(0, first + d - 1 - p)  # blocks i - b .. i + b: rows lo .. hi - 1
+            hi = min(size, first + p + 1)
+            ue = 0.0  # e^T u = e^T A e
+            for r in range(lo, hi):
+                s = 0.0
+                for k in range(d):
+                    s += band_entry(bnd, r, first + k) * normal[w, k]
+                u[r] = s
+            for k in range(d):
+                ue += normal[w, k] * u[first + k]
+            # entries (R, C), R >= C, with R in block i: both e_R and (where C is in block i) e_C;
+            # C from block i - b (the blocks before it are no spring's)
+            for r in range(d):
+                row = first + r
+                for col in range(lo, row + 1):
+                    e_col = normal[w, col - first] if col >= first else 0.0
+                    bnd[row - col, row] += (-normal[w, r] * u[col] - u[row] * e_col
+                                            + (ue + 1.0) * normal[w, r] * e_col)
+            # entries (R, C) with C in block i and R in blocks i + 1 .. i + b: e_R = 0
+            for c in range(d):
+                col = first + c
+                for row in range(first + d, hi):
+                    bnd[row - col, row] -= u[row] * normal[w, c]
+            s = 0.0
+            for k in range(d):
+                s += normal[w, k] * work.rhs[i, k]
+            for k in range(d):
+                work.rhs[i, k] -= normal[w, k] * s
+
+
+@kernel(inline="always", **LANE_FLAGS)
+def solve(work, n, d):
+    """Solve A dv = rhs in place (``work.rhs``): block Thomas for a chain, else banded Cholesky;
+    either overwrites the matrix's factored storage."""
+    if work.bandwidth <= 1:
+        solve_block_tridiagonal(work, n, d)
+    else:
+        solve_banded_cholesky(work, n, d)
+
+
+@kernel(inline="always", **LANE_FLAGS)
+def save_system(work, n, d):
+    """Keep the parts of the linear system that a solve overwrites (a chain's diagonal blocks,
+    or the band, and the right-hand side), for the filtered solves."""
+    for i in range(n):
+        for r in range(d):
+            work.rhs_saved[i, r] = work.rhs[i, r]
+    if work.bandwidth <= 1:
+        for i in range(n):
+            for r in range(d):
+                for c in range(d):
+                    work.diag_saved[r, i, c] = work.diag[r, i, c]
+    else:
+        for k in range(work.band.shape[0]):
+            for col in range(work.band.shape[1]):
+                work.band_saved[k, col] = work.band[k, col]
+
+
+@kernel(inline="always", **LANE_FLAGS)
+def restore_system(work, n, d):
+    """Undo a solve: the saved parts of :func:`save_system` back in place."""
+    for i in range(n):
+        for r in range(d):
+            work.rhs[i, r] = work.rhs_saved[i, r]
+    if work.bandwidth <= 1:
+        for i in range(n):
+            for r in range(d):
+                for c in range(d):
+                    work.diag[r, i, c] = work.diag_saved[r, i, c]
+    else:
+        for k in range(work.band.shape[0]):
+            for col in range(work.band.shape[1]):
+                work.band[k, col] = work.band_saved[k, col]
+
+
 @kernel(**LANE_FLAGS)
 def implicit_euler(dyn, lanes, h, scratch, width, dim):
     """One linearised backward-Euler substep of one system (``width`` = 1), in place.
 
-    With walls holding particles, a chain's step is solved free first; the held particles that
-    the solution moves into their walls are then kept on the planes (:func:`add_constraints`,
-    :func:`constrain_to_walls`) and the filtered system is solved again, until no other held
-    particle is moved in (the set only grows: keeping one particle on its wall can push a
-    neighbour that the free solution pulled off into its own). The held particles left free
-    are pulled off and leave. Any other spring graph's solve is not filtered, and its held
-    particles are stopped on the wall after the solve (``collisions.settle_contacts``)."""
+    With walls holding particles, the step is solved free first; the held particles that the
+    solution moves into their walls are then kept on the planes (:func:`add_constraints`,
+    :func:`constrain_to_walls` for a chain's matrix, :func:`constrain_band_to_walls` for any
+    other graph's) and the filtered system is solved again, until no other held particle is
+    moved in (the set only grows: keeping one particle on its wall can push a neighbour that the
+    free solution pulled off into its own). The held particles left free are pulled off and
+    leave."""
     n = lanes.x.shape[0]
     work = scratch.implicit
     assemble(dyn, lanes, h, scratch, dim)
-    if work.bandwidth <= 1 and dyn.holds[0] != 0:
-        # the free solve overwrites the diagonal blocks and the right-hand side (not ``off``):
-        # keep them for the filtered solve instead of assembling again
-        diag, rhs = work.diag, work.rhs
-        diag_saved, rhs_saved = work.diag_saved, work.rhs_saved
-        for i in range(n):
-            for r in range(dim):
-                rhs_saved[i, r] = rhs[i, r]
-                for c in range(dim):
-                    diag_saved[r, i, c] = diag[r, i, c]
-        solve_block_tridiagonal(work, n, dim)  # free
+    if dyn.holds[0] != 0:
+        # the free solve overwrites the matrix's factored part and the right-hand side (not a
+        # chain's ``off``): keep them for the filtered solve instead of assembling again
+        save_system(work, n, dim)
+        solve(work, n, dim)  # free
+        rhs = work.rhs
         v0 = lanes.v.reshape((n, dim))
         trial_dv = scratch.xt.reshape((n, dim))  # (the explicit methods' stage state; free here)
         constrained = work.constrained
@@ -363,17 +467,14 @@ def implicit_euler(dyn, lanes, h, scratch, width, dim):
                     trial_dv[i, k] = rhs[i, k]
             if add_constraints(dyn, v0, trial_dv, constrained, n, dim) == 0:
                 break  # the last solution moves no free held particle into its wall
-            for i in range(n):
-                for k in range(dim):
-                    rhs[i, k] = rhs_saved[i, k]
-                    for c in range(dim):
-                        diag[k, i, c] = diag_saved[k, i, c]
-            constrain_to_walls(dyn, constrained, work, n, dim)
-            solve_block_tridiagonal(work, n, dim)
-    elif work.bandwidth <= 1:
-        solve_block_tridiagonal(work, n, dim)
+            restore_system(work, n, dim)
+            if work.bandwidth <= 1:
+                constrain_to_walls(dyn, constrained, work, n, dim)
+            else:
+                constrain_band_to_walls(dyn, constrained, work, n, dim)
+            solve(work, n, dim)
     else:
-        solve_banded_cholesky(work, n, dim)
+        solve(work, n, dim)
     x = lanes.x.reshape((n, dim))
     v = lanes.v.reshape((n, dim))
     for i in range(n):
