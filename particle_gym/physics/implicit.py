@@ -37,9 +37,9 @@ class ImplicitScratch(NamedTuple):
         off: (d, n, d) the blocks (i, i + 1) likewise.
         band: (d (b + 1), n d) the lower band of any other spring graph's matrix
             (band[k, R] = A[R, R - k]); (1, 1) and unused for a chain.
-        diag_saved, rhs_saved: (d, n, d) and (n, d), a chain's diagonal blocks and right-hand
-            side kept across the free solve when walls hold particles (the solve overwrites them).
-        band_saved: the shape of ``band``, any other graph's band kept likewise.
+        matrix_saved, rhs_saved: a chain's diagonal blocks (d, n, d), or any other graph's band
+            as (d (b + 1), n, d), and the right-hand side (n, d), kept across the free solve
+            when walls hold particles (the solve overwrites them).
         constrained: (n_walls, n) 1.0 for a held pair (i, w) that the filtered solve keeps on
             its wall in this substep (:func:`add_constraints`).
         bandwidth: b = max |i - j| over the springs (0 without springs; <= 1 is a chain).
@@ -50,9 +50,8 @@ class ImplicitScratch(NamedTuple):
     diag: np.ndarray
     off: np.ndarray
     band: np.ndarray
-    diag_saved: np.ndarray
+    matrix_saved: np.ndarray
     rhs_saved: np.ndarray
-    band_saved: np.ndarray
     constrained: np.ndarray
     bandwidth: int
 
@@ -68,11 +67,11 @@ def new_implicit_scratch(blocks: int, n: int, d: int, bandwidth: int,
                          num_walls: int = 0) -> ImplicitScratch:
     """An :class:`ImplicitScratch` whose arrays lead with a ``blocks`` axis (one per system)."""
     band = (d * (bandwidth + 1), n * d) if bandwidth > 1 else (1, 1)
+    saved_rows = d * (bandwidth + 1) if bandwidth > 1 else d
     return ImplicitScratch(np.zeros((blocks, n, d)), np.zeros((blocks, n, d)),
                            np.zeros((blocks, d, n, d)), np.zeros((blocks, d, n, d)),
-                           np.zeros((blocks, *band)), np.zeros((blocks, d, n, d)),
-                           np.zeros((blocks, n, d)), np.zeros((blocks, *band)),
-                           np.zeros((blocks, num_walls, n)), bandwidth)
+                           np.zeros((blocks, *band)), np.zeros((blocks, saved_rows, n, d)),
+                           np.zeros((blocks, n, d)), np.zeros((blocks, num_walls, n)), bandwidth)
 
 
 @kernel(inline="always", **LANE_FLAGS)
@@ -411,11 +410,12 @@ def save_system(work, n, d):
         for i in range(n):
             for r in range(d):
                 for c in range(d):
-                    work.diag_saved[r, i, c] = work.diag[r, i, c]
+                    work.matrix_saved[r, i, c] = work.diag[r, i, c]
     else:
+        band_saved = work.matrix_saved.reshape(work.band.shape)
         for k in range(work.band.shape[0]):
             for col in range(work.band.shape[1]):
-                work.band_saved[k, col] = work.band[k, col]
+                band_saved[k, col] = work.band[k, col]
 
 
 @kernel(inline="always", **LANE_FLAGS)
@@ -428,11 +428,12 @@ def restore_system(work, n, d):
         for i in range(n):
             for r in range(d):
                 for c in range(d):
-                    work.diag[r, i, c] = work.diag_saved[r, i, c]
+                    work.diag[r, i, c] = work.matrix_saved[r, i, c]
     else:
+        band_saved = work.matrix_saved.reshape(work.band.shape)
         for k in range(work.band.shape[0]):
             for col in range(work.band.shape[1]):
-                work.band[k, col] = work.band_saved[k, col]
+                work.band[k, col] = band_saved[k, col]
 
 
 @kernel(**LANE_FLAGS)

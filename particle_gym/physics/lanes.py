@@ -279,8 +279,8 @@ def block_scratch(scratch, b, implicit):
 def block_implicit(implicit, b):
     """The :class:`~particle_gym.physics.implicit.ImplicitScratch` of block ``b``."""
     s = implicit
-    return ImplicitScratch(s.rhs[b], s.g[b], s.diag[b], s.off[b], s.band[b], s.diag_saved[b],
-                           s.rhs_saved[b], s.band_saved[b], s.constrained[b], s.bandwidth)
+    return ImplicitScratch(s.rhs[b], s.g[b], s.diag[b], s.off[b], s.band[b], s.matrix_saved[b],
+                           s.rhs_saved[b], s.constrained[b], s.bandwidth)
 
 
 def run_substeps(model, lanes, stepping, scratch, events, method, width, dim):
