@@ -455,11 +455,11 @@ class NumpySystem:
         With D = end_a - end_b (n, n_springs) the matrix is M + h k_drag I + sum_s D_s D_s^T (x)
         (h C_s + h^2 K_s) and h^2 df/dx v0 = -h^2 D (K_s (v_a - v_b)).
 
-        With held pairs the step is solved free first; each held
-        particle the solution moves into its wall, (v0 + dv) . N < 0, then has its block row
-        and column projected with S = I - N N^T and N N^T added to its diagonal block,
-        rhs_i <- S rhs_i, and the system is solved again (its dv stays in the plane), until the
-        solution moves no other held particle in (the set of filtered pairs only grows).
+        With held pairs the step is solved free first; each held particle the solution moves
+        into its wall, (v0 + dv) . N < 0, then has its block row and column projected with
+        S = I - N N^T and N N^T added to its diagonal block, rhs_i <- S rhs_i, and the system
+        is solved again (its dv stays in the plane), until the solution moves no other held
+        particle in (the set of filtered pairs only grows), whatever the spring graph.
         """
         a_mat, rhs = self.implicit_system(x, v, t, ctrl, h)
         dv = self.solve(a_mat, rhs)
