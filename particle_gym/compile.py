@@ -16,15 +16,20 @@ Examples::
     python -m particle_gym.compile --envs particle_gym/ChainReach-v0 \\
         --integrators rk4 implicit_euler --dims 2 3 --num-envs 1 256
 
-Progress goes to stderr, one line per combination; the exit status is 1 if any failed.
+The combinations are compiled ``--jobs`` at a time (default: one per core this process may run
+on), each in a worker process of its own: numba compiles in one thread, and the cache takes
+several processes writing at once. Progress goes to stderr, one line per combination as it
+finishes; the exit status is 1 if any failed.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import sys
 import time
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import gymnasium as gym
 
@@ -33,6 +38,7 @@ from particle_gym.envs.params import EnvParams
 from particle_gym.physics import jit
 from particle_gym.physics.integrators import INTEGRATORS
 from particle_gym.physics.lanes import lane_width
+from particle_gym.physics.threads import available_cores
 
 
 def combinations(env_ids: Sequence[str], integrators: Sequence[str | None],
@@ -66,6 +72,16 @@ def warm(env_id: str, integrator: str | None, dim: int | None, num_envs: int) ->
     env.close()
 
 
+def _warm_and_time(combination: tuple) -> str:
+    """:func:`warm` one ``(env_id, integrator, dim, num_envs)``; its time, or why it failed."""
+    t0 = time.perf_counter()
+    try:
+        warm(*combination)
+    except Exception as exc:  # noqa: BLE001 - reported, the others still run
+        return f"FAILED: {type(exc).__name__}: {exc}"
+    return f"{time.perf_counter() - t0:.1f} s"
+
+
 def _bar(done: int, total: int, width: int = 24) -> str:
     filled = round(width * done / total)
     return "[" + "#" * filled + "." * (width - filled) + f"] {done}/{total}"
@@ -90,29 +106,50 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="spatial dimensions (default: each env's own)")
     ap.add_argument("--num-envs", nargs="+", type=_positive, default=[1, 256], metavar="N",
                     help="batch sizes: 1 is gym.make, more is gym.make_vec (default: 1 256)")
+    ap.add_argument("--jobs", type=_positive, default=available_cores(), metavar="N",
+                    help="combinations compiled at once, each in a process of its own "
+                    "(default: one per core, here %(default)s; 1: in this process)")
     args = ap.parse_args(argv)
 
     jit.suppress_compile_notice()  # the notice would tell the user to run this command
     todo = combinations(args.envs, args.integrators, args.dims, args.num_envs)
     where = jit.CACHE_DIR if jit.CACHE_DIR is not None else "memory only (nothing is kept)"
+    # without a cache directory each process would compile into its own memory, for nothing
+    jobs = 1 if jit.CACHE_DIR is None else min(args.jobs, len(todo))
     print(f"particle_gym {particle_gym.__version__}: compiling {len(todo)} combinations "
-          f"into {where}", file=sys.stderr)
+          f"into {where}" + (f" in {jobs} worker processes" if jobs > 1 else ""),
+          file=sys.stderr)
     failed = 0
     start = time.perf_counter()
-    for done, (env_id, integrator, dim, n) in enumerate(todo, start=1):
-        t0 = time.perf_counter()
+    for done, (combination, status) in enumerate(_run(todo, jobs), start=1):
+        env_id, integrator, dim, n = combination
         what = (f"{env_id} integrator={integrator or 'default'} dim={dim or 'default'} "
                 f"num_envs={n}")
-        try:
-            warm(env_id, integrator, dim, n)
-            status = f"{time.perf_counter() - t0:.1f} s"
-        except Exception as exc:  # noqa: BLE001 - reported, the others still run
-            failed += 1
-            status = f"FAILED: {type(exc).__name__}: {exc}"
+        failed += status.startswith("FAILED")
         print(f"{_bar(done, len(todo))} {what}: {status}", file=sys.stderr, flush=True)
     print(f"done in {time.perf_counter() - start:.1f} s"
           f"{f', {failed} failed' if failed else ''}", file=sys.stderr)
     return 1 if failed else 0
+
+
+def _run(todo: list[tuple], jobs: int):
+    """(combination, status) for every combination of ``todo``, as each finishes: in this
+    process for ``jobs`` = 1, else in ``jobs`` worker processes (started with ``spawn``: a
+    fresh interpreter, whatever this process imported or started)."""
+    if jobs == 1:
+        for combination in todo:
+            yield combination, _warm_and_time(combination)
+        return
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(jobs, mp_context=context,
+                             initializer=jit.suppress_compile_notice) as pool:
+        futures = {pool.submit(_warm_and_time, c): c for c in todo}
+        for future in as_completed(futures):
+            try:
+                status = future.result()
+            except Exception as exc:  # noqa: BLE001 - a worker that died: reported too
+                status = f"FAILED: {type(exc).__name__}: {exc}"
+            yield futures[future], status
 
 
 if __name__ == "__main__":

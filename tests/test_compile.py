@@ -30,8 +30,9 @@ from particle_gym.physics import forces
 notices = []
 logging.getLogger("particle_gym").addHandler(logging.Handler())
 logging.getLogger("particle_gym").handlers[-1].emit = lambda record: notices.append(record)
-env = gym.make(sys.argv[1]) if sys.argv[2] == "1" else gym.make_vec(
-    sys.argv[1], num_envs=int(sys.argv[2]), vectorization_mode="vector_entry_point")
+kwargs = {"dim": int(sys.argv[3])} if len(sys.argv) > 3 else {}
+env = gym.make(sys.argv[1], **kwargs) if sys.argv[2] == "1" else gym.make_vec(
+    sys.argv[1], num_envs=int(sys.argv[2]), vectorization_mode="vector_entry_point", **kwargs)
 env.reset(seed=0)
 env.step(env.action_space.sample())
 print(json.dumps({"hits": sum(step.env_step._cache_hits.values()),
@@ -60,7 +61,7 @@ def test_combinations_are_one_per_compiled_lane_width():
 
 
 @pytest.mark.parametrize("argv", [["--envs", "Nope-v0"], ["--integrators", "rk5"],
-                                  ["--dims", "4"], ["--num-envs", "0"]])
+                                  ["--dims", "4"], ["--num-envs", "0"], ["--jobs", "0"]])
 def test_bad_arguments_are_refused_before_compiling(argv, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(argv)
@@ -83,6 +84,24 @@ def test_a_later_process_loads_what_the_command_compiled(tmp_path):
     stats = json.loads(later.stdout.splitlines()[-1])
     assert stats == {"hits": 1, "misses": 0, "notices": 0, "compiler registries": False,
                      "attractor loops": 0}
+
+
+@pytest.mark.slow
+def test_two_jobs_compile_in_two_processes_into_the_cache_a_later_process_loads(tmp_path):
+    warm = subprocess.run([sys.executable, "-m", "particle_gym.compile", "--envs", REACH,
+                           "--dims", "2", "3", "--num-envs", "1", "--jobs", "2"],
+                          env=fresh_env(tmp_path), capture_output=True, text=True, timeout=600)
+    assert warm.returncode == 0, warm.stderr
+    assert "in 2 worker processes" in warm.stderr
+    assert "2/2" in warm.stderr and "FAILED" not in warm.stderr
+    assert "compiling the physics kernels" not in warm.stderr  # the workers keep quiet too
+    for dim in ("2", "3"):
+        later = subprocess.run([sys.executable, "-c", LATER_PROCESS, REACH, "1", dim],
+                               env=fresh_env(tmp_path), capture_output=True, text=True,
+                               timeout=600)
+        assert later.returncode == 0, later.stderr
+        stats = json.loads(later.stdout.splitlines()[-1])
+        assert stats["hits"] == 1 and stats["misses"] == 0 and stats["notices"] == 0, dim
 
 
 @pytest.mark.slow
