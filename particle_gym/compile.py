@@ -17,9 +17,9 @@ Examples::
         --integrators rk4 implicit_euler --dims 2 3 --num-envs 1 256
 
 The combinations are compiled ``--jobs`` at a time (default: one per core this process may run
-on), each in a worker process of its own: numba compiles in one thread, and the cache takes
-several processes writing at once. Progress goes to stderr, one line per combination as it
-finishes; the exit status is 1 if any failed.
+on, at most 8), each in a worker process of its own: numba compiles in one thread, and the
+cache takes several processes writing at once. Progress goes to stderr, one line per
+combination as it finishes; the exit status is 1 if any failed.
 """
 
 from __future__ import annotations
@@ -39,6 +39,10 @@ from particle_gym.physics import jit
 from particle_gym.physics.integrators import INTEGRATORS
 from particle_gym.physics.lanes import lane_width
 from particle_gym.physics.threads import available_cores
+
+# at most this many worker processes by default: each compiling process holds a few hundred MB
+# (docs/benchmarks.md, section 4), too much to start one per core on a large node unasked
+MAX_DEFAULT_JOBS = 8
 
 
 def combinations(env_ids: Sequence[str], integrators: Sequence[str | None],
@@ -106,9 +110,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="spatial dimensions (default: each env's own)")
     ap.add_argument("--num-envs", nargs="+", type=_positive, default=[1, 256], metavar="N",
                     help="batch sizes: 1 is gym.make, more is gym.make_vec (default: 1 256)")
-    ap.add_argument("--jobs", type=_positive, default=available_cores(), metavar="N",
-                    help="combinations compiled at once, each in a process of its own "
-                    "(default: one per core, here %(default)s; 1: in this process)")
+    ap.add_argument("--jobs", type=_positive, default=min(available_cores(), MAX_DEFAULT_JOBS),
+                    metavar="N", help="combinations compiled at once, each in a process of its "
+                    f"own (default: one per core, at most {MAX_DEFAULT_JOBS}; here %(default)s; "
+                    "1: in this process)")
     args = ap.parse_args(argv)
 
     jit.suppress_compile_notice()  # the notice would tell the user to run this command
