@@ -400,40 +400,34 @@ def solve(work, n, d):
 
 
 @kernel(inline="always", **LANE_FLAGS)
-def save_system(work, n, d):
-    """Keep the parts of the linear system that a solve overwrites (a chain's diagonal blocks,
-    or the band, and the right-hand side), for the filtered solves."""
-    for i in range(n):
-        for r in range(d):
-            work.rhs_saved[i, r] = work.rhs[i, r]
-    if work.bandwidth <= 1:
-        for i in range(n):
-            for r in range(d):
-                for c in range(d):
-                    work.matrix_saved[r, i, c] = work.diag[r, i, c]
-    else:
-        band_saved = work.matrix_saved.reshape(work.band.shape)
-        for k in range(work.band.shape[0]):
-            for col in range(work.band.shape[1]):
-                band_saved[k, col] = work.band[k, col]
+def copy_values(source, target):
+    """target <- source, entry by entry in memory order (both C-contiguous, of one size)."""
+    size = source.size
+    flat_source = source.reshape(size)
+    flat_target = target.reshape(size)
+    for k in range(size):
+        flat_target[k] = flat_source[k]
 
 
 @kernel(inline="always", **LANE_FLAGS)
-def restore_system(work, n, d):
-    """Undo a solve: the saved parts of :func:`save_system` back in place."""
-    for i in range(n):
-        for r in range(d):
-            work.rhs[i, r] = work.rhs_saved[i, r]
+def save_system(work):
+    """Keep the parts of the linear system that a solve overwrites (the right-hand side and a
+    chain's diagonal blocks, or the band) in ``rhs_saved`` and ``matrix_saved``."""
+    copy_values(work.rhs, work.rhs_saved)
     if work.bandwidth <= 1:
-        for i in range(n):
-            for r in range(d):
-                for c in range(d):
-                    work.diag[r, i, c] = work.matrix_saved[r, i, c]
+        copy_values(work.diag, work.matrix_saved)
     else:
-        band_saved = work.matrix_saved.reshape(work.band.shape)
-        for k in range(work.band.shape[0]):
-            for col in range(work.band.shape[1]):
-                work.band[k, col] = band_saved[k, col]
+        copy_values(work.band, work.matrix_saved)
+
+
+@kernel(inline="always", **LANE_FLAGS)
+def restore_system(work):
+    """Undo a solve: what :func:`save_system` kept, back in place."""
+    copy_values(work.rhs_saved, work.rhs)
+    if work.bandwidth <= 1:
+        copy_values(work.matrix_saved, work.diag)
+    else:
+        copy_values(work.matrix_saved, work.band)
 
 
 @kernel(**LANE_FLAGS)
@@ -453,7 +447,7 @@ def implicit_euler(dyn, lanes, h, scratch, width, dim):
     if dyn.holds[0] != 0:
         # the free solve overwrites the matrix's factored part and the right-hand side (not a
         # chain's ``off``): keep them for the filtered solve instead of assembling again
-        save_system(work, n, dim)
+        save_system(work)
         solve(work, n, dim)  # free
         rhs = work.rhs
         v0 = lanes.v.reshape((n, dim))
@@ -468,7 +462,7 @@ def implicit_euler(dyn, lanes, h, scratch, width, dim):
                     trial_dv[i, k] = rhs[i, k]
             if add_constraints(dyn, v0, trial_dv, constrained, n, dim) == 0:
                 break  # the last solution moves no free held particle into its wall
-            restore_system(work, n, dim)
+            restore_system(work)
             if work.bandwidth <= 1:
                 constrain_to_walls(dyn, constrained, work, n, dim)
             else:
