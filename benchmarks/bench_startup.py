@@ -13,6 +13,10 @@ only. ``to first step`` is the wall time from the parent starting the subprocess
 first step (interpreter start included; ``time.time`` on both sides); ``total`` is the
 subprocess's whole wall time seen by the parent, which adds the interpreter's shutdown (with
 numba imported, mostly its final garbage collection).
+
+``--processes N`` (default 4) adds a scenario of N such processes started at once with one empty
+cache, as a vector env's worker processes or a cluster's jobs start: its row is the process that
+was ready last, the same in every column (and warm is N processes at once on the cache they wrote).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 from _common import load_average, machine_header, print_table
 
@@ -66,6 +71,14 @@ def run_child(cache_dir: str, env_id: str, num_envs: int) -> dict:
     return result
 
 
+def run_children(cache_dir: str, env_id: str, num_envs: int, processes: int) -> dict:
+    """``processes`` children started at once on one cache; the result of the last one ready."""
+    with ThreadPoolExecutor(processes) as pool:
+        results = list(pool.map(lambda _: run_child(cache_dir, env_id, num_envs),
+                                range(processes)))
+    return max(results, key=lambda r: r["to first step"])
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one repetition, single env only")
@@ -73,9 +86,12 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="cold/warm pairs per scenario")
     ap.add_argument("--vector", type=int, default=256,
                     help="num_envs of the gym.make_vec scenario (0: skip it)")
+    ap.add_argument("--processes", type=int, default=4,
+                    help="processes of the gym.make scenario of processes started at once "
+                         "(0: skip it)")
     args = ap.parse_args(argv)
     if args.quick:
-        args.repeats, args.vector = 1, 0
+        args.repeats, args.vector, args.processes = 1, 0, 0
 
     print("# bench_startup: import + first make + reset + step")
     print(machine_header(("numpy", "numba", "gymnasium")))
@@ -84,16 +100,18 @@ def main(argv=None) -> int:
     print(f"protocol: {args.repeats} repetitions; each a fresh NUMBA_CACHE_DIR, cold run then warm "
           "run; median (min-max) in seconds")
     print()
-    scenarios = [("gym.make", 0)]
+    scenarios = [("gym.make", 0, 1)]
     if args.vector:
-        scenarios.append((f"gym.make_vec({args.vector})", args.vector))
+        scenarios.append((f"gym.make_vec({args.vector})", args.vector, 1))
+    if args.processes:
+        scenarios.append((f"{args.processes} x gym.make at once", 0, args.processes))
     rows = []
-    for label, num_envs in scenarios:
+    for label, num_envs, processes in scenarios:
         runs = {"cold": [], "warm": []}
         for _ in range(args.repeats):
             with tempfile.TemporaryDirectory(prefix="numba-cache-") as cache:
-                runs["cold"].append(run_child(cache, args.env_id, num_envs))
-                runs["warm"].append(run_child(cache, args.env_id, num_envs))
+                runs["cold"].append(run_children(cache, args.env_id, num_envs, processes))
+                runs["warm"].append(run_children(cache, args.env_id, num_envs, processes))
             print(f"  {label}: cold {runs['cold'][-1]['total']:.2f} s, warm "
                   f"{runs['warm'][-1]['to first step']:.2f} s to the first step, "
                   f"{runs['warm'][-1]['total']:.2f} s in all (load {load_average()})",

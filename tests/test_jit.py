@@ -36,6 +36,8 @@ PROBE = textwrap.dedent("""
     system = ParticleSystem(b.finalize())
     system.step(0.1, 1)
     print("RESULT", repr(float(system.v[0, 0, 1])), "CACHE", jit.CACHE_DIR)
+    from particle_gym.physics import lanes
+    print("COMPILED", sum(lanes.advance_batch._cache_misses.values()))
 """)
 
 
@@ -153,8 +155,43 @@ def test_four_cold_processes_compile_into_one_cache_at_once(package_copy):
     values = {float([x for x in o[0].splitlines() if x.startswith("RESULT")][0].split()[1])
               for o in outs}
     assert len(values) == 1 and values.pop() == pytest.approx(-0.981, rel=1e-12)
+    # one of them compiled the step; the others waited for it and loaded it from the cache
+    compiled = [int(x.split()[1]) for o in outs for x in o[0].splitlines()
+                if x.startswith("COMPILED")]
+    assert sorted(compiled) == [0, 0, 0, 1], outs
     # the cache they wrote together loads
     assert result(run_probe(root, env)) == pytest.approx(-0.981, rel=1e-12)
+
+
+# a process that takes the compile lock "probe", with a short wait, and says whether it waited
+LOCK_TAKER = textwrap.dedent("""
+    import logging, time
+    logging.basicConfig(level=logging.DEBUG, format="LOG %(message)s")
+    logging.getLogger("numba").setLevel(logging.WARNING)
+    from particle_gym.physics import jit
+    jit.COMPILE_LOCK_TIMEOUT = 1.0
+    start = time.monotonic()
+    with jit.compile_lock("probe"):
+        print("TOOK", round(time.monotonic() - start, 2))
+""")
+
+
+@pytest.mark.skipif(jit.CACHE_DIR is None or getattr(jit, "fcntl", None) is None,
+                    reason="no cache directory or no file locks here")
+def test_the_compile_lock_excludes_other_processes_and_is_reentrant():
+    with jit.compile_lock("probe"):
+        with jit.compile_lock("probe"):  # re-entrant: a nested hold does not wait for itself
+            held = subprocess.run([sys.executable, "-c", LOCK_TAKER], capture_output=True,
+                                  text=True, timeout=120)
+    assert held.returncode == 0, held.stderr[-2000:]
+    # the other process waited, gave up after its timeout and went on, saying so
+    assert "waiting for another process compiling probe" in held.stderr
+    assert "compiling it here as well" in held.stderr
+    assert float(held.stdout.split("TOOK")[1]) >= 1.0
+    free = subprocess.run([sys.executable, "-c", LOCK_TAKER], capture_output=True, text=True,
+                          timeout=120)
+    assert free.returncode == 0, free.stderr[-2000:]
+    assert "waiting" not in free.stderr and float(free.stdout.split("TOOK")[1]) < 1.0
 
 
 # --- what compiled code may read --------------------------------------------------------------

@@ -18,8 +18,11 @@ package's flags) and cached on disk by :class:`PackageCache` instead of numba's 
   garbled, from an interrupted write) is deleted and the function recompiled, with one logged
   warning naming the file.
 
-Several processes may compile into the same directory at once: numba writes each file to a
-temporary name and renames it into place.
+Several processes may use the same directory at once: numba writes each file to a temporary
+name and renames it into place, and an entry point's compile for one signature is done by one
+process at a time (:func:`compile_lock`), so processes that start cold together (a vector env's
+worker processes, test workers, the jobs of a cluster) compile it once and load it from the cache
+instead of each compiling it.
 
 :func:`bind` looks a compiled specialisation up once for a tuple of arguments (skipping numba's
 type dispatch on every call) and, while a cold compile takes longer than
@@ -37,10 +40,17 @@ import re
 import sys
 import tempfile
 import threading
+import time
+
+try:
+    import fcntl
+except ImportError:  # not on POSIX: processes do not wait for each other's compiles
+    fcntl = None
 
 import numba
 import numpy as np
 from llvmlite import ir as llvm_ir
+from numba.core import sigutils
 from numba.core.caching import CompileResultCacheImpl, FunctionCache, _CacheLocator
 from numba.core.codegen import JITCodeLibrary
 from numba.core.compiler import CompilerBase, DefaultPassBuilder
@@ -314,6 +324,118 @@ class _InnerDispatcher(CPUDispatcher):
                         "code only (make it with kernel(entry=True) to call it from Python)")
 
 
+# --- one process compiles an entry point, the others wait and load it -----------------------
+#
+# Processes that start with a cold cache at once would each compile the same kernels, and where
+# they outnumber the cores they also share the cores while doing it: four cold processes on two
+# cores each take twice as long as one. An entry point's compile for one signature (which compiles
+# the whole call tree below it) is therefore done under an exclusive lock on a file of its own in
+# CACHE_DIR: the first process compiles and saves it, the others wait and then load it from the
+# cache. The operating system releases the lock of a process that dies (``flock``).
+
+# s a process waits for another process's compile before compiling the kernel itself
+COMPILE_LOCK_TIMEOUT = 900.0
+# s between two attempts to take a lock another process holds
+_LOCK_POLL = 0.05
+
+_held: dict[pathlib.Path, int] = {}  # lock file -> depth, the locks this process holds
+_thread_locks: dict[pathlib.Path, threading.RLock] = {}
+_thread_locks_guard = threading.Lock()
+
+
+def _reset_after_fork() -> None:
+    # a forked child holds none of its parent's locks (its threads are gone)
+    global _thread_locks_guard
+    _held.clear()
+    _thread_locks.clear()
+    _thread_locks_guard = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_reset_after_fork)
+
+
+def _take(fd: int, name: str) -> bool:
+    """Take the exclusive lock on ``fd``, waiting up to COMPILE_LOCK_TIMEOUT for a process that
+    holds it; False if it could not be had (the caller then compiles without it)."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except BlockingIOError:
+        pass
+    except OSError:  # a file system without locks
+        return False
+    logger.debug("particle_gym: waiting for another process compiling %s", name)
+    deadline = time.monotonic() + COMPILE_LOCK_TIMEOUT
+    while time.monotonic() < deadline:
+        time.sleep(_LOCK_POLL)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return True
+        except BlockingIOError:
+            continue
+        except OSError:
+            return False
+    logger.warning("particle_gym: waited %.0f s for another process compiling %s; compiling it "
+                   "here as well", COMPILE_LOCK_TIMEOUT, name)
+    return False
+
+
+@contextlib.contextmanager
+def compile_lock(name: str):
+    """Hold the lock named ``name`` (a file in ``CACHE_DIR/locks``) for the block: exclusive
+    between processes, one thread at a time within a process, and re-entrant. Without a cache
+    directory, or where the lock file cannot be made or locked, the block runs without it."""
+    if CACHE_DIR is None or fcntl is None:
+        yield
+        return
+    path = CACHE_DIR / "locks" / f"{name}.lock"
+    with _thread_locks_guard:
+        in_process = _thread_locks.setdefault(path, threading.RLock())
+    with in_process:
+        if _held.get(path):  # this thread holds it already
+            _held[path] += 1
+            try:
+                yield
+            finally:
+                _held[path] -= 1
+            return
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError:
+            yield
+            return
+        try:
+            locked = _take(fd, name)
+            _held[path] = 1
+            try:
+                yield
+            finally:
+                _held[path] = 0
+                if locked:
+                    fcntl.flock(fd, fcntl.LOCK_UN)
+        finally:
+            os.close(fd)
+
+
+class _EntryDispatcher(CPUDispatcher):
+    """A compiled function called from Python (:func:`kernel` with ``entry=True``): a signature
+    it has not compiled or loaded in this process yet is compiled under :func:`compile_lock`, so
+    another process compiling the same one is waited for and its result loaded from the cache."""
+
+    def compile(self, sig):
+        args, _ = sigutils.normalize_signature(sig)
+        if tuple(args) in self.overloads:
+            return super().compile(sig)
+        code = self.py_func.__code__
+        signature = hashlib.sha256(str(tuple(args)).encode()).hexdigest()[:16]
+        module = os.path.splitext(os.path.basename(code.co_filename))[0]
+        with compile_lock(f"{module}.{self.py_func.__qualname__}-{code.co_firstlineno}-"
+                          f"{signature}"):
+            return super().compile(sig)
+
+
 def kernel(fn=None, *, entry: bool = False, **flags):
     """``numba.njit(**flags)`` with the package's cache (none if :data:`CACHE_DIR` is None).
 
@@ -329,8 +451,7 @@ def kernel(fn=None, *, entry: bool = False, **flags):
     def wrap(f):
         wrappers = dict(no_cfunc_wrapper=True) if entry else INNER
         dispatcher = numba.njit(**flags, **wrappers)(f)
-        if not entry:
-            dispatcher.__class__ = _InnerDispatcher
+        dispatcher.__class__ = _EntryDispatcher if entry else _InnerDispatcher
         if CACHE_DIR is not None:
             dispatcher._cache = PackageCache(f)
         dispatcher.entry = entry
