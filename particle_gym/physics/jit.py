@@ -402,7 +402,7 @@ def compile_lock(name: str):
             return
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+            fd = os.open(path, os.O_RDONLY | os.O_CREAT, 0o666)  # flock needs no write access
         except OSError:
             yield
             return
