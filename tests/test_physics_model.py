@@ -3,7 +3,12 @@ the parameter, the valid range and the value; good input builds a frozen, minima
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import pickle
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -277,3 +282,52 @@ def test_a_model_without_attractors_says_so_in_its_type():
     assert bare.attractors.strength.shape == (0,) and bare.attractors.center.shape == (0, 2)
     b.add_attractor([0.0, 0.0], 1.0)
     assert type(b.finalize().attractors) is Attractors
+
+
+def test_a_model_without_walls_says_so_in_its_type():
+    """No walls: the bundle is a NoWalls, a Walls with zero rows, whose type keeps the contact
+    model out of the substep loop's compile; with some, a plain Walls, and ``without_walls`` and
+    pickling keep the type."""
+    from particle_gym.physics.model import NoWalls, Walls
+
+    b = ModelBuilder(dim=2)
+    b.add_particle([0.0, 1.0], mass=1.0)
+    bare = b.finalize()
+    assert type(bare.walls) is NoWalls and isinstance(bare.walls, Walls)
+    assert bare.walls.normal.shape == (0, 2) and bare.num_walls == 0
+    assert type(pickle.loads(pickle.dumps(bare)).walls) is NoWalls
+    b.add_box([-1.0, 0.0], [1.0, 2.0], 0.5)
+    boxed = b.finalize()
+    assert type(boxed.walls) is Walls and boxed.num_walls == 4
+    assert type(boxed.without_walls().walls) is NoWalls
+
+
+# a cold process steps a chain without walls and says which of the contact model's kernels it
+# compiled
+WALL_FREE_PROCESS = """
+import json
+from particle_gym.physics import ModelBuilder, ParticleSystem, collisions, lanes
+b = ModelBuilder(dim=2)
+for i in range(3):
+    b.add_particle([0.1 * i, 1.0], mass=0.1)
+b.add_spring(0, 1, 100.0, 1.0, 0.1)
+b.add_spring(1, 2, 100.0, 1.0, 0.1)
+b.add_gravity([0.0, -9.81])
+system = ParticleSystem(b.finalize(), 2, "rk4")
+system.step(1e-3, 10)
+print(json.dumps({name: len(kernel.overloads) for name, kernel in (
+    ("settle_contacts", collisions.settle_contacts),
+    ("nearest_wall_depths", collisions.nearest_wall_depths),
+    ("locate_impacts", lanes.locate_impacts), ("advance_batch", lanes.advance_batch))}))
+"""
+
+
+def test_a_model_without_walls_compiles_none_of_the_contact_model(tmp_path):
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))  # empty: everything is compiled
+    env.pop("NUMBA_DISABLE_JIT", None)
+    out = subprocess.run([sys.executable, "-c", WALL_FREE_PROCESS], env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    compiled = json.loads(out.stdout.splitlines()[-1])
+    assert compiled == {"settle_contacts": 0, "nearest_wall_depths": 0, "locate_impacts": 0,
+                        "advance_batch": 1}

@@ -44,6 +44,7 @@ from particle_gym.physics.forces import accelerations, dynamics, energy
 from particle_gym.physics.implicit import ImplicitScratch, new_implicit_scratch, spring_bandwidth
 from particle_gym.physics.integrators import INTEGRATORS
 from particle_gym.physics.jit import INNER, LANE_FLAGS, kernel
+from particle_gym.physics.model import NoWalls
 
 # Systems per block for the explicit integrators: the measured optimum on the vector env
 # (docs/benchmarks.md, "Lanes").
@@ -305,18 +306,19 @@ def integrate(dyn, lanes, h, scratch, method, width, dim):
     raise TypeError("integrate is called from compiled code only")
 
 
-def _substep_loop(info):
+def _substep_loop(info, has_walls: bool):
     """:func:`run_substeps` for the integrator of ``info`` (an ``IntegratorInfo``): its
     ``begin`` and ``substep`` are called from the loop (and inlined there by LLVM) and no other
     method is compiled at all. (The loop is a closure over the two functions: dispatching on the
-    method's code inside one compiled body had numba type every method.)"""
+    method's code inside one compiled body had numba type every method.) ``has_walls`` is a
+    constant of the closure too: without walls numba prunes the branches of the contact model
+    before typing them, so none of it is compiled."""
     begin, substep = info.begin, info.substep
 
     def loop(model, lanes, stepping, scratch, events, method, width, dim):
         h = stepping.h
         t = lanes.t
         walls = model.walls
-        has_walls = walls.normal.shape[0] > 0
         holds = scratch.holds
         nearest = scratch.tmp[2]
         dyn = dynamics(model, scratch.held, holds)
@@ -368,7 +370,9 @@ def _one_substep(info):
     return one
 
 
-_SUBSTEP_LOOPS = [_substep_loop(info) for info in INTEGRATORS.values()]
+# [integrator code][the model has walls]
+_SUBSTEP_LOOPS = [(_substep_loop(info, False), _substep_loop(info, True))
+                  for info in INTEGRATORS.values()]
 _ONE_SUBSTEPS = [_one_substep(info) for info in INTEGRATORS.values()]
 
 
@@ -381,7 +385,8 @@ def _literal_constants(name, constants):
 @overload(run_substeps, jit_options=dict(LANE_FLAGS, **INNER), prefer_literal=True)
 def _run_substeps(model, lanes, stepping, scratch, events, method, width, dim):
     _literal_constants("run_substeps", (method, width, dim))
-    return _SUBSTEP_LOOPS[method.literal_value]
+    walls = model.types[model.fields.index("walls")]
+    return _SUBSTEP_LOOPS[method.literal_value][walls.instance_class is not NoWalls]
 
 
 @overload(integrate, jit_options=dict(LANE_FLAGS, **INNER), prefer_literal=True)

@@ -141,12 +141,20 @@ class Walls(NamedTuple):
     rest_speed: float
 
 
+class NoWalls(Walls):
+    """The walls of a model that has none: a :class:`Walls` with zero rows whose type tells the
+    compiler so; the walls' contact model (``physics/collisions.py``) is not compiled into the
+    substep loop for it (``lanes.run_substeps``)."""
+
+    __slots__ = ()
+
+
 class Model(NamedTuple):
     """Static description of a particle system; no step mutates it (its arrays are read-only).
 
     ``n`` particles in d = 2 or 3 dimensions, SI units. A bundle has zero rows when the scene has
-    no object of its kind; a model without attractors holds a :class:`NoAttractors`, so that
-    their loop is not compiled for it.
+    no object of its kind; a model without attractors holds a :class:`NoAttractors` and one
+    without walls a :class:`NoWalls`, so that their code is not compiled for it.
     """
 
     particles: Particles
@@ -180,7 +188,7 @@ class Model(NamedTuple):
     def without_walls(self) -> Model:
         """The same model with no walls."""
         d = self.dim
-        return self._replace(walls=_bundle(Walls, np.zeros((0, d)), np.zeros((0, d)),
+        return self._replace(walls=_bundle(NoWalls, np.zeros((0, d)), np.zeros((0, d)),
                                            np.zeros(0), self.walls.rest_speed))
 
 
@@ -377,7 +385,7 @@ class ModelBuilder:
             winds=_bundle(Winds, rows([w[0] for w in self._winds], d),
                           rows([w[1] for w in self._winds], d), column(self._winds, 2),
                           column(self._winds, 3)),
-            walls=_bundle(Walls, rows([w[0] for w in self._walls], d),
+            walls=_bundle(Walls if self._walls else NoWalls, rows([w[0] for w in self._walls], d),
                           rows([w[1] for w in self._walls], d), column(self._walls, 2),
                           float(self.rest_speed)),
         )
