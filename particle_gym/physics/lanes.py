@@ -306,31 +306,35 @@ def integrate(dyn, lanes, h, scratch, method, width, dim):
     raise TypeError("integrate is called from compiled code only")
 
 
-def _substep_loop(info, has_walls: bool):
+def _substep_loop(info, with_walls: bool):
     """:func:`run_substeps` for the integrator of ``info`` (an ``IntegratorInfo``): its
     ``begin`` and ``substep`` are called from the loop (and inlined there by LLVM) and no other
     method is compiled at all. (The loop is a closure over the two functions: dispatching on the
-    method's code inside one compiled body had numba type every method.) ``has_walls`` is a
+    method's code inside one compiled body had numba type every method.) ``with_walls`` is a
     constant of the closure too: without walls numba prunes the branches of the contact model
-    before typing them, so none of it is compiled."""
+    before typing them, so none of it is compiled. With walls the run-time test of their count
+    stays: the loop is then the code it was without the constant, down to the step's machine
+    code (without the test the machine code changed and the stock envs ran slower,
+    docs/benchmarks.md, section 4)."""
     begin, substep = info.begin, info.substep
 
     def loop(model, lanes, stepping, scratch, events, method, width, dim):
         h = stepping.h
         t = lanes.t
         walls = model.walls
+        has_walls = walls.normal.shape[0] > 0
         holds = scratch.holds
         nearest = scratch.tmp[2]
         dyn = dynamics(model, scratch.held, holds)
-        if has_walls:  # the holds of the call's starting state (nothing is counted)
+        if with_walls and has_walls:  # the holds of the call's starting state (nothing is counted)
             settle_contacts(walls, lanes.x, lanes.v, scratch.held, holds, lanes.contacts,
                             lanes.impacts, lanes.fixes, scratch.tmp, width, dim)
         begin(dyn, lanes, scratch, width, dim)
         for _ in range(stepping.num_substeps):
-            if has_walls:
+            if with_walls and has_walls:
                 save_start(lanes.x, lanes.v, scratch.x_start, scratch.v_start, width, dim)
             substep(dyn, lanes, h, scratch, width, dim)
-            if has_walls:
+            if with_walls and has_walls:
                 smallest = nearest_wall_depths(walls, lanes.x, nearest, scratch.tmp, width, dim)
                 if smallest < -TOUCH:  # these lanes crossed a wall: step them again, located
                     for lane in range(width):
