@@ -223,7 +223,8 @@ class Batch:
         energy = np.empty((len(envs), 3))
         x, v = sys.x[envs], sys.v[envs]
         if self._energy_call is None:  # looked up once for these types (every reset's are)
-            self._energy_call = bind(batch_energy, (sys.model, x, v, energy))
+            self._energy_call = bind(batch_energy, (sys.model, x, v, energy),
+                                     what=f"{type(self.task).__name__}: {sys.describe()}")
         self._energy_call(sys.model, x, v, energy)
         b.energy[envs] = energy
         b.energy_budget[envs] = energy.sum(axis=1)
