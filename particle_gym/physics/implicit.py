@@ -300,6 +300,16 @@ def add_constraints(dyn, v0, dv, constrained, n, d):
     return added
 
 
+@kernel(inline="always", **LANE_FLAGS)
+def project_rhs(rhs, i, normal, w, d):
+    """rhs[i] <- (I - N N^T) rhs[i], N = normal[w] (row i of the (n, d) right-hand side)."""
+    s = 0.0
+    for k in range(d):
+        s += normal[w, k] * rhs[i, k]
+    for k in range(d):
+        rhs[i, k] -= normal[w, k] * s
+
+
 @kernel(**LANE_FLAGS)
 def constrain_to_walls(dyn, constrained, work, n, d):
     """Baraff & Witkin's constraints by filtering (their section 5), for a chain's matrix: each
@@ -323,11 +333,7 @@ def constrain_to_walls(dyn, constrained, work, n, d):
             for r in range(d):
                 for c in range(d):
                     work.diag[r, i, c] += normal[w, r] * normal[w, c]
-            s = 0.0
-            for k in range(d):
-                s += normal[w, k] * work.rhs[i, k]
-            for k in range(d):
-                work.rhs[i, k] -= normal[w, k] * s
+            project_rhs(work.rhs, i, normal, w, d)
 
 
 @kernel(inline="always", **LANE_FLAGS)
@@ -382,11 +388,7 @@ def constrain_band_to_walls(dyn, constrained, work, n, d):
                 col = first + c
                 for row in range(first + d, hi):
                     bnd[row - col, row] -= u[row] * normal[w, c]
-            s = 0.0
-            for k in range(d):
-                s += normal[w, k] * work.rhs[i, k]
-            for k in range(d):
-                work.rhs[i, k] -= normal[w, k] * s
+            project_rhs(work.rhs, i, normal, w, d)
 
 
 @kernel(inline="always", **LANE_FLAGS)
