@@ -358,27 +358,23 @@ if hasattr(os, "register_at_fork"):
 def _take(fd: int, name: str) -> bool:
     """Take the exclusive lock on ``fd``, waiting up to COMPILE_LOCK_TIMEOUT for a process that
     holds it; False if it could not be had (the caller then compiles without it)."""
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        return True
-    except BlockingIOError:
-        pass
-    except OSError:  # a file system without locks
-        return False
-    logger.debug("particle_gym: waiting for another process compiling %s", name)
-    deadline = time.monotonic() + COMPILE_LOCK_TIMEOUT
-    while time.monotonic() < deadline:
-        time.sleep(_LOCK_POLL)
+    deadline = None
+    while True:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             return True
-        except BlockingIOError:
-            continue
-        except OSError:
+        except BlockingIOError:  # another process holds it
+            pass
+        except OSError:  # a file system without locks
             return False
-    logger.warning("particle_gym: waited %.0f s for another process compiling %s; compiling it "
-                   "here as well", COMPILE_LOCK_TIMEOUT, name)
-    return False
+        if deadline is None:
+            logger.debug("particle_gym: waiting for another process compiling %s", name)
+            deadline = time.monotonic() + COMPILE_LOCK_TIMEOUT
+        elif time.monotonic() >= deadline:
+            logger.warning("particle_gym: waited %.0f s for another process compiling %s; "
+                           "compiling it here as well", COMPILE_LOCK_TIMEOUT, name)
+            return False
+        time.sleep(_LOCK_POLL)
 
 
 @contextlib.contextmanager
